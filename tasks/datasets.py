@@ -1,0 +1,663 @@
+"""Dataset readers for the official benchmark layouts, the user's own frames and videos: ``open_dataset(SPEC)``.
+
+SPEC = ``KIND[:PATH][?key=value&...]``. Every reader lists its pairs from file names only (no image is decoded
+until an item is indexed) and gives each sample a stable id such as ``middlebury/Grove2/frame10``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+
+from tasks.errors import DataError
+from tasks.flow_io import read_flo, read_image, read_kitti_flow, read_mask, read_pfm
+from tasks.io_atomic import is_temp_name
+from tasks.metrics import known_flow
+from tasks.sample import FlowDataset, FlowSample
+
+#: every dataset KIND that :func:`open_dataset` understands
+KINDS = (
+    "synthetic",
+    "middlebury",
+    "sintel",
+    "kitti2012",
+    "kitti2015",
+    "kitti-raw",
+    "chairs",
+    "frames",
+    "video",
+    "motorcycle-stereo",
+)
+#: file extensions taken as images by ``frames:DIR`` (case-insensitive)
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
+#: options each KIND accepts (synthetic passes its options through to the generator)
+OPTIONS: dict[str, tuple[str, ...]] = {
+    "middlebury": ("frames",),
+    "sintel": ("pass", "raw"),
+    "kitti2012": ("color",),
+    "kitti2015": (),
+    "kitti-raw": (),
+    "chairs": ("split",),
+    "frames": (),
+    "video": ("step", "max_frames"),
+    "motorcycle-stereo": (),
+}
+#: kinds that take no PATH
+PATHLESS = ("synthetic", "motorcycle-stereo")
+#: multi-view KITTI frames near the benchmark pair (10, 11) left out of training, as the paper does
+KITTI_BENCHMARK_FRAMES = frozenset({9, 10, 11, 12})
+SINTEL_PASSES = ("clean", "final")
+CHAIRS_SPLITS = {"train": 1, "val": 2}
+CHAIRS_SPLIT_FILE = "FlyingChairs_train_val.txt"
+
+
+# ---------------------------------------------------------------- spec parsing
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """A parsed dataset SPEC."""
+
+    kind: str
+    path: str | None
+    options: dict[str, str] = field(default_factory=dict)
+
+
+def parse_spec(spec: str) -> DatasetSpec:
+    """Split ``KIND[:PATH][?key=value&...]`` into its parts; DataError for an unknown kind or a malformed query."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise DataError(f"empty dataset SPEC {spec!r}: use KIND[:PATH][?key=value], KIND one of {', '.join(KINDS)}")
+    body, _, query = spec.strip().partition("?")
+    kind, sep, path = body.partition(":")
+    kind = kind.strip().lower()
+    if kind not in KINDS:
+        raise DataError(f"unknown dataset kind {kind!r} in SPEC {spec!r}: choose one of {', '.join(KINDS)}")
+    options: dict[str, str] = {}
+    for part in filter(None, query.split("&")):
+        key, eq, value = part.partition("=")
+        if not eq or not key:
+            raise DataError(f"malformed option {part!r} in dataset SPEC {spec!r}: write key=value, joined by '&'")
+        options[key.strip()] = value.strip()
+    if kind in PATHLESS:
+        if sep and path:
+            raise DataError(f"dataset kind {kind!r} takes no PATH, got {path!r} in SPEC {spec!r}")
+        return DatasetSpec(kind, None, options)
+    if not path:
+        raise DataError(f"dataset kind {kind!r} needs a path: write '{kind}:PATH' (got SPEC {spec!r})")
+    allowed = OPTIONS[kind]
+    for key in options:
+        if key not in allowed:
+            listed = ", ".join(allowed) if allowed else "none"
+            raise DataError(f"unknown option {key!r} for dataset kind {kind!r} in SPEC {spec!r} (options: {listed})")
+    return DatasetSpec(kind, path, options)
+
+
+def _flag(options: dict[str, str], key: str, spec: str) -> bool:
+    """A boolean option: 1/true/yes/on or 0/false/no/off (absent = False)."""
+    value = options.get(key, "0").lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off", ""):
+        return False
+    raise DataError(f"option {key}={options[key]!r} in dataset SPEC {spec!r} must be 1 or 0")
+
+
+def _positive_int(options: dict[str, str], key: str, default: int | None, spec: str) -> int | None:
+    """A positive integer option."""
+    if key not in options:
+        return default
+    try:
+        value = int(options[key])
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise DataError(f"option {key}={options[key]!r} in dataset SPEC {spec!r} must be a positive integer")
+    return value
+
+
+# ---------------------------------------------------------------- the generic lazy pair dataset
+
+
+@dataclass(frozen=True)
+class PairEntry:
+    """File paths of one pair and its ground truth; decoded only by :func:`load_pair`."""
+
+    sample_id: str
+    img1: Path
+    img2: Path
+    flow: Path | None = None  # .flo, KITTI .png or .pfm
+    flow_noc: Path | None = None  # KITTI non-occluded GT: occ = valid_occ & ~valid_noc
+    occ: Path | None = None  # Sintel occlusion mask (255 = occluded)
+    invalid: Path | None = None  # Sintel invalid mask (255 = invalid)
+
+
+def _read_gt_flow(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """GT flow and its valid mask from .flo / KITTI .png / .pfm; unknown values are zeroed and marked invalid."""
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        return read_kitti_flow(path)
+    flow = read_flo(path) if suffix == ".flo" else read_pfm(path)[..., :2]
+    valid = known_flow(flow)
+    return np.where(valid[..., None], flow, 0.0).astype(np.float32), valid
+
+
+def _check_size(expected: tuple[int, int], got: tuple[int, int], path: Path, ref: Path) -> None:
+    """DataError when a file's H×W differs from the pair's first frame."""
+    if tuple(got) != tuple(expected):
+        raise DataError(
+            f"{path} is {got[0]}×{got[1]} but {ref} is {expected[0]}×{expected[1]}: the frames and ground truth "
+            "of a pair must have the same size (re-export them at one resolution)"
+        )
+
+
+def load_pair(entry: PairEntry, source: str) -> FlowSample:
+    """Decode one :class:`PairEntry` into a :class:`FlowSample`, checking that every part has the same size."""
+    img1 = read_image(entry.img1)
+    img2 = read_image(entry.img2)
+    size = img1.shape[:2]
+    _check_size(size, img2.shape[:2], entry.img2, entry.img1)
+    sample = FlowSample(entry.sample_id, source, img1, img2)
+    if entry.flow is None:
+        return sample
+    flow, valid = _read_gt_flow(entry.flow)
+    _check_size(size, flow.shape[:2], entry.flow, entry.img1)
+    occ = None
+    if entry.flow_noc is not None:
+        _, valid_noc = read_kitti_flow(entry.flow_noc)
+        _check_size(size, valid_noc.shape, entry.flow_noc, entry.img1)
+        occ = valid & ~valid_noc
+    if entry.occ is not None:
+        occ = read_mask(entry.occ)
+        _check_size(size, occ.shape, entry.occ, entry.img1)
+    if entry.invalid is not None:
+        invalid = read_mask(entry.invalid)
+        _check_size(size, invalid.shape, entry.invalid, entry.img1)
+        valid = valid & ~invalid
+    sample.flow, sample.valid, sample.occ = flow, valid, occ
+    return sample
+
+
+class PairDataset(FlowDataset):
+    """A dataset of :class:`PairEntry` items, decoded lazily one at a time."""
+
+    def __init__(self, name: str, source: str, entries: list[PairEntry], *, labelled: bool) -> None:
+        self.name = name
+        self.source = source
+        self.entries = list(entries)
+        self.labelled = labelled
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, index: int) -> FlowSample:
+        return load_pair(self.entries[_index(index, len(self))], self.source)
+
+    def sample_ids(self) -> list[str]:
+        """Ids of all pairs, without decoding any file."""
+        return [e.sample_id for e in self.entries]
+
+
+def _index(index: int, length: int) -> int:
+    """A valid non-negative index (negative counts from the end), or IndexError/TypeError."""
+    if not isinstance(index, (int, np.integer)):
+        raise TypeError(f"dataset indices must be integers, got {type(index).__name__}")
+    if not -length <= index < length:
+        raise IndexError(f"index {index} out of range for a dataset of {length} samples")
+    return int(index) % length
+
+
+# ---------------------------------------------------------------- file-system helpers
+
+
+def _require_dir(path: str | Path, kind: str) -> Path:
+    """The dataset folder; DataError when it is missing, a file, or empty."""
+    root = Path(path).expanduser()
+    if not root.exists():
+        raise DataError(f"{kind} dataset folder {root} does not exist: fix the path in the SPEC '{kind}:PATH'")
+    if not root.is_dir():
+        raise DataError(f"{kind} dataset path {root} is a file, but a folder in the official layout is expected")
+    if not any(_visible(root.iterdir())):
+        raise DataError(f"{kind} dataset folder {root} is empty: put the dataset's files there (official layout)")
+    return root
+
+
+def _visible(paths: Iterable[Path]) -> list[Path]:
+    """Paths that are neither hidden nor temp files of an unfinished atomic write."""
+    return [p for p in paths if not p.name.startswith(".") and not is_temp_name(p.name)]
+
+
+def _subdirs(folder: Path) -> list[Path]:
+    """Visible sub-folders, sorted by name."""
+    return sorted(p for p in _visible(folder.iterdir()) if p.is_dir()) if folder.is_dir() else []
+
+
+def _layout_error(kind: str, root: Path, expected: str) -> DataError:
+    """A DataError saying which sub-folders a layout needs and which were found."""
+    found = ", ".join(p.name for p in _subdirs(root)) or "no sub-folders"
+    return DataError(
+        f"{root} is not in the {kind} layout: expected {expected} (found: {found}); "
+        "point the SPEC at the dataset's root folder"
+    )
+
+
+def _natural_key(name: str) -> list:
+    """Sort key that orders 'frame2' before 'frame10'."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def _numbered(folder: Path, pattern: str) -> dict[int, Path]:
+    """Files of ``folder`` whose name fully matches ``pattern`` (one integer group), keyed by that number."""
+    regex = re.compile(pattern, re.IGNORECASE)
+    out: dict[int, Path] = {}
+    if folder.is_dir():
+        for p in _visible(folder.iterdir()):
+            m = regex.fullmatch(p.name)
+            if m and p.is_file():
+                out[int(m.group(1))] = p
+    return out
+
+
+def _nonempty(name: str, kind: str, root: Path, entries: list[PairEntry], what: str, *, labelled: bool) -> PairDataset:
+    """The dataset of ``entries``; DataError when a layout yielded no pairs."""
+    if not entries:
+        raise DataError(f"no {what} found under {root} for the {kind} reader: check the folder's contents")
+    return PairDataset(name, kind, entries, labelled=labelled)
+
+
+def _consecutive(frames: list[Path]) -> list[tuple[Path, Path]]:
+    """Each frame with its successor."""
+    return list(zip(frames[:-1], frames[1:]))
+
+
+# ---------------------------------------------------------------- Middlebury
+
+
+def _middlebury(spec: DatasetSpec, name: str) -> PairDataset:
+    """Middlebury other-data / other-data-gray / other-gt-flow: labelled 10→11 pairs, or all pairs (frames=1)."""
+    root = _require_dir(spec.path, "middlebury")
+    colour, grey, gt_dir = root / "other-data", root / "other-data-gray", root / "other-gt-flow"
+    all_frames = _flag(spec.options, "frames", name)
+    if not (colour.is_dir() or grey.is_dir()) or not (all_frames or gt_dir.is_dir()):
+        need = "other-data/ or other-data-gray/" + ("" if all_frames else ", and other-gt-flow/")
+        raise _layout_error("Middlebury", root, need)
+    frame_re = r"frame(\d+)\.(?:png|ppm|jpg|jpeg|bmp|tif|tiff)"
+
+    listed: dict[str, tuple[dict[int, Path], dict[int, Path]]] = {}
+
+    def frames_of(seq: str) -> tuple[dict[int, Path], dict[int, Path]]:
+        if seq not in listed:
+            listed[seq] = (_numbered(colour / seq, frame_re), _numbered(grey / seq, frame_re))
+        return listed[seq]
+
+    def pick(seq: str, a: int, b: int) -> tuple[Path, Path] | None:
+        # colour frames preferred where both frames of the pair exist in colour
+        for found in frames_of(seq):
+            if a in found and b in found:
+                return found[a], found[b]
+        return None
+
+    entries = []
+    if all_frames:
+        seqs = sorted({p.name for p in _subdirs(colour) + _subdirs(grey)})
+        for seq in seqs:
+            numbers = sorted(set().union(*frames_of(seq)))
+            for a, b in zip(numbers[:-1], numbers[1:]):
+                pair = pick(seq, a, b)
+                if pair:
+                    entries.append(PairEntry(f"middlebury/{seq}/{pair[0].stem}", *pair))
+        return _nonempty(name, "middlebury", root, entries, "frame pairs", labelled=False)
+    for seq_dir in _subdirs(gt_dir):
+        for num, flo in sorted(_numbered(seq_dir, r"flow(\d+)\.flo").items()):
+            pair = pick(seq_dir.name, num, num + 1)
+            if pair is None:
+                width = len(flo.stem) - len("flow")
+                f1, f2 = f"frame{num:0{width}d}.png", f"frame{num + 1:0{width}d}.png"
+                raise DataError(
+                    f"ground truth {flo} has no frames: expected {f1} and {f2} in "
+                    f"{colour / seq_dir.name} or {grey / seq_dir.name}"
+                )
+            entries.append(PairEntry(f"middlebury/{seq_dir.name}/{pair[0].stem}", *pair, flow=flo))
+    return _nonempty(name, "middlebury", root, entries, "flowNN.flo files", labelled=True)
+
+
+# ---------------------------------------------------------------- MPI Sintel
+
+
+def _training_dir(root: Path, marker: str) -> Path:
+    """``root/training`` when present, else ``root`` itself when it already holds ``marker``."""
+    if (root / "training").is_dir():
+        return root / "training"
+    return root if (root / marker).is_dir() else root / "training"
+
+
+def _sintel(spec: DatasetSpec, name: str) -> PairDataset:
+    """MPI Sintel training/<pass>/<scene>/frame_%04d.png with flow/, occlusions/, invalid/; raw=1: all pairs."""
+    root = _require_dir(spec.path, "sintel")
+    pass_ = spec.options.get("pass", "clean")
+    if pass_ not in SINTEL_PASSES:
+        raise DataError(f"option pass={pass_!r} in dataset SPEC {name!r} must be one of {', '.join(SINTEL_PASSES)}")
+    raw = _flag(spec.options, "raw", name)
+    train = _training_dir(root, pass_)
+    images, flow_dir = train / pass_, train / "flow"
+    occ_dir, inv_dir = train / "occlusions", train / "invalid"
+    if not images.is_dir() or not (raw or flow_dir.is_dir()):
+        need = f"training/{pass_}/" + ("" if raw else ", training/flow/ (and training/occlusions/, training/invalid/)")
+        raise _layout_error("MPI Sintel", root, need + " — use raw=1 for unlabelled pairs without flow/")
+    frame_re = r"frame_(\d+)\.png"
+    entries = []
+    if raw:
+        for scene in _subdirs(images):
+            frames = [p for _, p in sorted(_numbered(scene, frame_re).items())]
+            entries += [PairEntry(f"sintel/{pass_}/{scene.name}/{a.stem}", a, b) for a, b in _consecutive(frames)]
+        return _nonempty(name, "sintel", root, entries, "frame pairs", labelled=False)
+    for scene in _subdirs(flow_dir):
+        frames = _numbered(images / scene.name, frame_re)
+        for num, flo in sorted(_numbered(scene, r"frame_(\d+)\.flo").items()):
+            if num not in frames or num + 1 not in frames:
+                raise DataError(
+                    f"ground truth {flo} has no frames: expected {images / scene.name}/frame_{num:04d}.png and "
+                    f"frame_{num + 1:04d}.png (is the {pass_!r} pass complete?)"
+                )
+            occ = _sintel_mask(occ_dir, scene.name, flo)
+            inv = _sintel_mask(inv_dir, scene.name, flo)
+            sid = f"sintel/{pass_}/{scene.name}/{frames[num].stem}"
+            entries.append(PairEntry(sid, frames[num], frames[num + 1], flow=flo, occ=occ, invalid=inv))
+    return _nonempty(name, "sintel", root, entries, "flow/<scene>/*.flo files", labelled=True)
+
+
+def _sintel_mask(folder: Path, scene: str, flo: Path) -> Path | None:
+    """The mask PNG for a flow file; None when the whole mask folder is absent, DataError when just it is."""
+    if not folder.is_dir():
+        return None
+    path = folder / scene / (flo.stem + ".png")
+    if not path.is_file():
+        raise DataError(f"{path} is missing: {folder.name}/ exists, so every flow file needs its mask")
+    return path
+
+
+# ---------------------------------------------------------------- KITTI 2012 / 2015 flow benchmarks
+
+
+def _kitti(spec: DatasetSpec, name: str, kind: str) -> PairDataset:
+    """KITTI training/<images>/<id>_10.png, _11.png with flow_occ (valid) and flow_noc (occ = occ-valid & ~noc)."""
+    root = _require_dir(spec.path, kind)
+    train = root / "training" if (root / "training").is_dir() else root
+    if kind == "kitti2012":
+        order = ("colored_0", "image_0") if _flag(spec.options, "color", name) else ("image_0", "colored_0")
+        expected = "training/image_0/ (or training/colored_0/) and training/flow_occ/ (and training/flow_noc/)"
+    else:
+        order = ("image_2",)
+        expected = "training/image_2/ and training/flow_occ/ (and training/flow_noc/)"
+    image_dir = next((train / d for d in order if (train / d).is_dir()), None)
+    occ_dir, noc_dir = train / "flow_occ", train / "flow_noc"
+    gt_dir = occ_dir if occ_dir.is_dir() else noc_dir
+    if image_dir is None or not gt_dir.is_dir():
+        raise _layout_error(kind.upper(), root, expected)
+    frames = _numbered(image_dir, r"(\d+)_10\.png")
+    entries = []
+    for num, gt in sorted(_numbered(gt_dir, r"(\d+)_10\.png").items()):
+        stem = gt.name[: -len("_10.png")]
+        img1, img2 = image_dir / f"{stem}_10.png", image_dir / f"{stem}_11.png"
+        if num not in frames or not img2.is_file():
+            raise DataError(f"ground truth {gt} has no frames: expected {img1} and {img2}")
+        noc = noc_dir / gt.name if gt_dir == occ_dir and (noc_dir / gt.name).is_file() else None
+        entries.append(PairEntry(f"{kind}/{stem}_10", img1, img2, flow=gt, flow_noc=noc))
+    return _nonempty(name, kind, root, entries, "<id>_10.png flow files", labelled=True)
+
+
+def _kitti_raw(spec: DatasetSpec, name: str) -> PairDataset:
+    """KITTI raw drives (<drive>/image_02/data/*.png) or multi-view (training|testing/image_2/<id>_NN.png)."""
+    root = _require_dir(spec.path, "kitti-raw")
+    entries: list[PairEntry] = []
+    data_dirs = sorted({d for depth in range(4) for d in root.glob("/".join(["*"] * depth + ["image_02", "data"]))})
+    for data in data_dirs:
+        if data.is_dir():
+            drive = data.parent.parent.resolve().name
+            frames = sorted(
+                (p for p in _visible(data.iterdir()) if p.suffix.lower() == ".png"), key=lambda p: _natural_key(p.name)
+            )
+            entries += [PairEntry(f"kitti-raw/{drive}/{a.stem}", a, b) for a, b in _consecutive(frames)]
+    for split in ("training", "testing"):
+        for sub in ("image_2", "colored_0"):
+            folder = root / split / sub
+            if not folder.is_dir():
+                continue
+            scenes: dict[str, dict[int, Path]] = {}
+            for p in _visible(folder.iterdir()):
+                m = re.fullmatch(r"(\d+)_(\d+)\.png", p.name)
+                if m:
+                    scenes.setdefault(m.group(1), {})[int(m.group(2))] = p
+            for scene, frames in sorted(scenes.items()):
+                for a in sorted(frames):
+                    # leave out pairs touching frames 9–12 (the benchmark pair 10→11 and its neighbours)
+                    if a + 1 in frames and not {a, a + 1} & KITTI_BENCHMARK_FRAMES:
+                        sid = f"kitti-raw/{split}/{frames[a].stem}"
+                        entries.append(PairEntry(sid, frames[a], frames[a + 1]))
+            break
+    if not entries and not data_dirs and not any((root / s).is_dir() for s in ("training", "testing")):
+        raise _layout_error(
+            "KITTI raw / multi-view", root, "<drive>/image_02/data/*.png or training|testing/image_2/<id>_NN.png"
+        )
+    return _nonempty(name, "kitti-raw", root, entries, "consecutive frame pairs", labelled=False)
+
+
+# ---------------------------------------------------------------- FlyingChairs
+
+
+def _chairs(spec: DatasetSpec, name: str) -> PairDataset:
+    """FlyingChairs data/NNNNN_img1.ppm, _img2.ppm, _flow.flo; split=train|val via FlyingChairs_train_val.txt."""
+    root = _require_dir(spec.path, "chairs")
+    data = root / "data" if (root / "data").is_dir() else root
+    firsts = _numbered(data, r"(\d+)_img1\.ppm")
+    if not firsts:
+        raise _layout_error("FlyingChairs", root, "data/ holding NNNNN_img1.ppm, NNNNN_img2.ppm, NNNNN_flow.flo")
+    entries = []
+    for num, img1 in sorted(firsts.items()):
+        stem = img1.name[: -len("_img1.ppm")]
+        img2, flo = data / f"{stem}_img2.ppm", data / f"{stem}_flow.flo"
+        for path in (img2, flo):
+            if not path.is_file():
+                raise DataError(
+                    f"{path} is missing: every FlyingChairs sample needs _img1.ppm, _img2.ppm and _flow.flo"
+                )
+        entries.append(PairEntry(f"chairs/{stem}", img1, img2, flow=flo))
+    split = spec.options.get("split")
+    if split is not None:
+        if split not in CHAIRS_SPLITS:
+            choices = ", ".join(CHAIRS_SPLITS)
+            raise DataError(f"option split={split!r} in dataset SPEC {name!r} must be one of {choices}")
+        entries = _chairs_split(entries, [root, data], CHAIRS_SPLITS[split])
+    return PairDataset(name, "chairs", entries, labelled=True)
+
+
+def _chairs_split(entries: list[PairEntry], folders: list[Path], code: int) -> list[PairEntry]:
+    """Keep the entries whose line in FlyingChairs_train_val.txt equals ``code`` (1 = train, 2 = val)."""
+    path = next((f / CHAIRS_SPLIT_FILE for f in folders if (f / CHAIRS_SPLIT_FILE).is_file()), None)
+    if path is None:
+        raise DataError(f"split option needs {CHAIRS_SPLIT_FILE} in {folders[0]}: download it beside data/")
+    try:
+        codes = [int(tok) for tok in path.read_text(encoding="utf-8").split()]
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path} must hold one 1 (train) or 2 (val) per line: {exc}") from exc
+    if len(codes) != len(entries):
+        raise DataError(
+            f"{path} lists {len(codes)} samples but {len(entries)} were found: the data/ folder is incomplete"
+        )
+    kept = [e for e, c in zip(entries, codes) if c == code]
+    if not kept:
+        raise DataError(f"{path} puts no sample in split {code} (1 = train, 2 = val)")
+    return kept
+
+
+# ---------------------------------------------------------------- the user's own frames and videos
+
+
+def _frames(spec: DatasetSpec, name: str) -> PairDataset:
+    """A folder of the user's frames in natural sorted order: every consecutive pair, unlabelled."""
+    root = _require_dir(spec.path, "frames")
+    frames = sorted(
+        (p for p in _visible(root.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+        key=lambda p: _natural_key(p.name),
+    )
+    if len(frames) < 2:
+        raise DataError(
+            f"{root} holds {len(frames)} image(s) with extension {'/'.join(e[1:] for e in IMAGE_EXTENSIONS)}: "
+            "frames:DIR needs at least two frames"
+        )
+    entries = [PairEntry(f"frames/{a.stem}", a, b) for a, b in _consecutive(frames)]
+    return PairDataset(name, "frames", entries, labelled=False)
+
+
+class VideoDataset(FlowDataset):
+    """Consecutive frame pairs of a video file decoded with cv2.VideoCapture (every ``step``-th frame)."""
+
+    labelled = False
+
+    def __init__(self, name: str, path: Path, *, step: int = 1, max_frames: int | None = None) -> None:
+        self.name = name
+        self.path = path
+        self.step = step
+        self._cap: cv2.VideoCapture | None = None
+        self._pos = 0
+        self._cache: tuple[int, np.ndarray] | None = None
+        limit = None if max_frames is None else (max_frames - 1) * step + 1
+        total = self._count(limit)
+        self.num_frames = (total + step - 1) // step  # frames 0, step, 2·step, ... that exist
+        if self.num_frames < 2:
+            raise DataError(f"video {path} has {total} decodable frame(s): at least two are needed (step={step})")
+
+    def _open(self) -> cv2.VideoCapture:
+        """A fresh capture at frame 0; DataError when the file cannot be opened."""
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise DataError(f"cannot open video {self.path}: unreadable or unsupported codec (convert it to .mp4/.avi)")
+        return cap
+
+    def _count(self, limit: int | None) -> int:
+        """Number of decodable frames (up to ``limit``), by grabbing through the file once."""
+        cap = self._open()
+        count = 0
+        try:
+            while (limit is None or count < limit) and cap.grab():
+                count += 1
+        finally:
+            cap.release()
+        return count
+
+    def _frame(self, index: int) -> np.ndarray:
+        """Frame ``index`` of the file as H×W×3 float32 RGB; sequential access decodes each frame once."""
+        if self._cache and self._cache[0] == index:
+            return self._cache[1]
+        if self._cap is None or index < self._pos:
+            if self._cap is not None:
+                self._cap.release()
+            self._cap, self._pos = self._open(), 0
+        while self._pos < index:
+            if not self._cap.grab():
+                raise DataError(f"video {self.path} ended before frame {index} (the file changed or is damaged)")
+            self._pos += 1
+        ok, bgr = self._cap.read()
+        if not ok:
+            raise DataError(f"cannot decode frame {index} of video {self.path} (the file is damaged)")
+        self._pos += 1
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        self._cache = (index, rgb)
+        return rgb
+
+    def __len__(self) -> int:
+        return self.num_frames - 1
+
+    def __getitem__(self, index: int) -> FlowSample:
+        i = _index(index, len(self))
+        img1 = self._frame(i * self.step)
+        img2 = self._frame((i + 1) * self.step)
+        return FlowSample(self.sample_ids()[i], "video", img1, img2)
+
+    def sample_ids(self) -> list[str]:
+        """Ids ``video/<stem>/<frame number>`` without decoding."""
+        return [f"video/{self.path.stem}/{i * self.step:06d}" for i in range(len(self))]
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.update(_cap=None, _pos=0, _cache=None)  # an open capture cannot be pickled
+        return state
+
+
+def _video(spec: DatasetSpec, name: str) -> VideoDataset:
+    """``video:FILE?step=N&max_frames=N``."""
+    path = Path(spec.path).expanduser()
+    if not path.is_file():
+        raise DataError(f"video file {path} does not exist: fix the path in the SPEC 'video:FILE'")
+    step = _positive_int(spec.options, "step", 1, name)
+    max_frames = _positive_int(spec.options, "max_frames", None, name)
+    return VideoDataset(name, path, step=step, max_frames=max_frames)
+
+
+# ---------------------------------------------------------------- stereo: Middlebury 2014 Motorcycle
+
+
+class MotorcycleStereo(FlowDataset):
+    """skimage.data.stereo_motorcycle(): one rectified pair; flow = (−disparity, 0), valid where the GT is finite."""
+
+    labelled = True
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __len__(self) -> int:
+        return 1
+
+    def sample_ids(self) -> list[str]:
+        """The single id."""
+        return ["motorcycle-stereo/motorcycle"]
+
+    def __getitem__(self, index: int) -> FlowSample:
+        _index(index, 1)
+        from skimage import data as skdata
+
+        left, right, disp = skdata.stereo_motorcycle()
+        disp = np.asarray(disp, dtype=np.float32)
+        valid = np.isfinite(disp)
+        # stereo for free: a left pixel x is seen at x − d in the right image, so u = −d, v = 0
+        flow = np.stack([np.where(valid, -disp, 0.0), np.zeros_like(disp)], axis=-1).astype(np.float32)
+        img1 = np.asarray(left, dtype=np.float32) / 255.0
+        img2 = np.asarray(right, dtype=np.float32) / 255.0
+        return FlowSample(self.sample_ids()[0], "motorcycle-stereo", img1, img2, flow=flow, valid=valid, disparity=disp)
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def _synthetic(spec: DatasetSpec, name: str) -> FlowDataset:
+    """The embedded synthetic generator (its options go to SyntheticScenes.from_options)."""
+    from tasks.synthetic import SyntheticScenes
+
+    dataset = SyntheticScenes.from_options(dict(spec.options))
+    if not getattr(dataset, "name", ""):  # keep the generator's own canonical name when it sets one
+        dataset.name = name
+    return dataset
+
+
+_READERS: dict[str, Callable[[DatasetSpec, str], FlowDataset]] = {
+    "synthetic": _synthetic,
+    "middlebury": _middlebury,
+    "sintel": _sintel,
+    "kitti2012": lambda s, n: _kitti(s, n, "kitti2012"),
+    "kitti2015": lambda s, n: _kitti(s, n, "kitti2015"),
+    "kitti-raw": _kitti_raw,
+    "chairs": _chairs,
+    "frames": _frames,
+    "video": _video,
+    "motorcycle-stereo": lambda s, n: MotorcycleStereo(n),
+}
+
+
+def open_dataset(spec: str) -> FlowDataset:
+    """Open a dataset from its SPEC ``KIND[:PATH][?key=value&...]`` (see :data:`KINDS`)."""
+    parsed = parse_spec(spec)
+    return _READERS[parsed.kind](parsed, spec.strip())

@@ -1,0 +1,130 @@
+"""Evaluation metrics on NumPy arrays: EPE (all / noc / occ), Fl, occlusion F1, stereo EPE and D1."""
+
+from __future__ import annotations
+
+import numbers
+from typing import Iterable, Mapping
+
+import numpy as np
+
+#: Middlebury marks unknown flow with |value| > 1e9 in either component
+UNKNOWN_FLOW_THRESH = 1e9
+#: Fl / D1 outlier: error > 3 px and > 5 % of the ground-truth magnitude (KITTI)
+OUTLIER_ABS_PX = 3.0
+OUTLIER_REL = 0.05
+
+
+def _mask(name: str, mask: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+    """``mask`` as H×W bool, or ValueError naming the shapes."""
+    if mask is None:
+        return None
+    mask = np.asarray(mask)
+    if mask.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {mask.shape}")
+    return mask.astype(bool, copy=False)
+
+
+def known_flow(gt: np.ndarray) -> np.ndarray:
+    """H×W bool: pixels whose GT flow is finite and not Middlebury-unknown (|value| > 1e9)."""
+    return (np.isfinite(gt) & (np.abs(gt) <= UNKNOWN_FLOW_THRESH)).all(axis=-1)
+
+
+def _mean(values: np.ndarray, mask: np.ndarray) -> float | None:
+    """Mean of ``values`` over ``mask``; None when the mask is empty."""
+    return float(values[mask].mean(dtype=np.float64)) if mask.any() else None
+
+
+def _outlier_percent(err: np.ndarray, mag: np.ndarray, mask: np.ndarray) -> float | None:
+    """Percent of masked pixels with err > 3 px and err > 5 % of |gt| (KITTI Fl / D1); None when empty."""
+    outlier = (err > OUTLIER_ABS_PX) & (err > OUTLIER_REL * mag)
+    return float(100.0 * outlier[mask].mean(dtype=np.float64)) if mask.any() else None
+
+
+def flow_metrics(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    *,
+    valid: np.ndarray | None = None,
+    occ: np.ndarray | None = None,
+) -> dict[str, float | None]:
+    """EPE over valid / non-occluded / occluded pixels and Fl (%); None where not computable.
+
+    Pixels with non-finite or Middlebury-unknown GT are always excluded. ``epe_noc`` / ``epe_occ`` are None when
+    ``occ`` is None (or when the corresponding set of pixels is empty).
+    """
+    pred = np.asarray(pred, dtype=np.float32)
+    gt = np.asarray(gt, dtype=np.float32)
+    if pred.shape != gt.shape or gt.ndim != 3 or gt.shape[2] != 2:
+        raise ValueError(f"pred and gt must both be H×W×2, got {pred.shape} and {gt.shape}")
+    shape = gt.shape[:2]
+    mask = known_flow(gt)
+    valid = _mask("valid", valid, shape)
+    occ = _mask("occ", occ, shape)
+    if valid is not None:
+        mask &= valid
+    gt_safe = np.where(mask[..., None], gt, 0.0)
+    # EPE = ‖w − w_gt‖₂ per pixel
+    err = np.sqrt(((pred - gt_safe) ** 2).sum(axis=-1))
+    mag = np.sqrt((gt_safe**2).sum(axis=-1))
+    return {
+        "epe_all": _mean(err, mask),
+        "epe_noc": None if occ is None else _mean(err, mask & ~occ),
+        "epe_occ": None if occ is None else _mean(err, mask & occ),
+        "fl_all": _outlier_percent(err, mag, mask),
+    }
+
+
+def occlusion_f1(pred_occ: np.ndarray, gt_occ: np.ndarray, *, valid: np.ndarray | None = None) -> float | None:
+    """F-measure of predicted occlusion: harmonic mean of precision and recall over valid pixels.
+
+    Degenerate cases: no valid pixels → None; no occlusion in the GT *and* none predicted → 1.0 (nothing to find,
+    nothing falsely found); otherwise with no true positive → 0.0 (precision or recall is 0 or undefined).
+    """
+    gt_occ = np.asarray(gt_occ).astype(bool, copy=False)
+    if gt_occ.ndim != 2:
+        raise ValueError(f"gt_occ must be H×W, got shape {gt_occ.shape}")
+    pred_occ = _mask("pred_occ", pred_occ, gt_occ.shape)
+    valid = _mask("valid", valid, gt_occ.shape)
+    if valid is not None:
+        pred_occ, gt_occ = pred_occ[valid], gt_occ[valid]
+    if gt_occ.size == 0:
+        return None
+    tp = int(np.count_nonzero(pred_occ & gt_occ))
+    fp = int(np.count_nonzero(pred_occ & ~gt_occ))
+    fn = int(np.count_nonzero(~pred_occ & gt_occ))
+    if tp + fp + fn == 0:
+        return 1.0
+    # F1 = 2PR / (P + R) = 2TP / (2TP + FP + FN)
+    return 2.0 * tp / (2.0 * tp + fp + fn)
+
+
+def disparity_metrics(
+    pred_disp: np.ndarray, gt_disp: np.ndarray, *, valid: np.ndarray | None = None
+) -> dict[str, float | None]:
+    """Stereo EPE (mean |d − d_gt|) and D1 (%: error > 3 px and > 5 % of d_gt); unknown GT (inf/NaN) excluded."""
+    pred = np.asarray(pred_disp, dtype=np.float32)
+    gt = np.asarray(gt_disp, dtype=np.float32)
+    if pred.shape != gt.shape or gt.ndim != 2:
+        raise ValueError(f"pred_disp and gt_disp must both be H×W, got {pred.shape} and {gt.shape}")
+    mask = np.isfinite(gt)
+    valid = _mask("valid", valid, gt.shape)
+    if valid is not None:
+        mask &= valid
+    gt_safe = np.where(mask, gt, 0.0)
+    err = np.abs(pred - gt_safe)
+    return {"epe": _mean(err, mask), "d1_all": _outlier_percent(err, np.abs(gt_safe), mask)}
+
+
+def mean_metrics(rows: Iterable[Mapping[str, object]]) -> dict[str, float | None]:
+    """Average each numeric key over the rows, ignoring None (None if all None); non-numeric keys are left out."""
+    sums: dict[str, list[float]] = {}
+    skipped: set[str] = set()
+    for row in rows:
+        for key, value in row.items():
+            if value is None:
+                sums.setdefault(key, [])
+            elif isinstance(value, numbers.Real) and not isinstance(value, bool):
+                sums.setdefault(key, []).append(float(value))
+            else:
+                skipped.add(key)
+    return {k: (float(np.mean(v)) if v else None) for k, v in sums.items() if k not in skipped}
