@@ -1,0 +1,225 @@
+"""Parquet pseudo-label shards: exact round trip, plain-pyarrow readability, metadata, validation, atomicity."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import uuid
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+
+from tasks import shards
+from tasks.errors import DataError
+from tasks.storage import RunFS
+
+H, W = 12, 20
+FINGERPRINT = "f" * 64
+META = {"ensemble_fingerprint": FINGERPRINT, "config_hash": "c0ffee", "alpha1": 0.01, "alpha2": 0.5,
+        "members": ["t0/ckpt-00000100.pt", "t1/ckpt-00000100.pt"]}
+
+
+def _rows(n: int = 3, size=(H, W), seed: int = 0) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    h, w = size
+    rows = []
+    for i in range(n):
+        members = rng.normal(scale=4.0, size=(4, h, w, 2)).astype(np.float32)
+        rows.append({
+            "sample_id": f"pair-{seed}-{i}", "source": "synthetic?split=train",
+            "img1": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+            "img2": rng.integers(0, 256, (h, w, 3), dtype=np.uint8).astype(np.float32) / 255.0,
+            "flow_fw": members.mean(axis=0), "flow_bw": rng.normal(scale=30.0, size=(h, w, 2)).astype(np.float32),
+            "conf_fw": rng.random((h, w)) > 0.3, "conf_bw": (rng.random((h, w)) > 0.5).astype(np.uint8),
+            "spread_fw": shards.flow_spread(members), "spread_bw": rng.random((h, w)).astype(np.float32),
+        })
+    return rows
+
+
+def test_round_trip_exact(tmp_path):
+    rows = _rows()
+    info = shards.write_shard(tmp_path / "labels" / "part-0.parquet", rows, metadata=META)
+    path = tmp_path / "labels" / "part-0.parquet"
+    data = path.read_bytes()
+    assert info["path"] == str(path) and info["rows"] == 3 and info["bytes"] == len(data)
+    assert (info["height"], info["width"]) == (H, W)
+    assert info["sha256"] == hashlib.sha256(data).hexdigest()
+    back = list(shards.shard_rows(shards.read_shard(path)))
+    assert [r["sample_id"] for r in back] == [r["sample_id"] for r in rows]
+    for src, got in zip(rows, back):
+        assert got["source"] == src["source"] and (got["height"], got["width"]) == (H, W)
+        for key in ("flow_fw", "flow_bw", "spread_fw", "spread_bw"):
+            assert got[key].dtype == np.float32 and np.array_equal(got[key], src[key]), key
+        for key in ("conf_fw", "conf_bw"):
+            assert got[key].dtype == bool and np.array_equal(got[key], src[key].astype(bool)), key
+        # PNG is lossless: uint8 input comes back exactly, and k/255 floats too
+        assert got["img1"].dtype == np.float32 and got["img1"].shape == (H, W, 3)
+        assert np.array_equal(np.rint(got["img1"] * 255).astype(np.uint8), src["img1"])
+        assert np.array_equal(got["img1"], src["img1"].astype(np.float32) / np.float32(255))
+        assert np.array_equal(got["img2"], src["img2"])
+
+
+def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
+    rows = _rows(2)
+    path = str(tmp_path / "part-1.parquet")
+    shards.write_shard(path, rows, metadata=META)
+    table = pq.read_table(path)  # no project code involved
+    assert table.schema.names == list(shards.COLUMNS)
+    col = table.column("flow_fw").combine_chunks()
+    assert col.type.extension_name == "arrow.fixed_shape_tensor"
+    assert list(col.type.shape) == [H, W, 2] and col.type.value_type == pa.float32()
+    flows = col.to_numpy_ndarray()
+    assert flows.shape == (2, H, W, 2)
+    assert np.array_equal(flows[1], rows[1]["flow_fw"])
+    # the raw storage (fixed-size list) is row-major H×W×2 too: readers without the extension get the same data
+    raw = col.storage.flatten().to_numpy().reshape(2, H, W, 2)
+    assert np.array_equal(raw, flows)
+    conf = table.column("conf_bw").combine_chunks()
+    assert list(conf.type.shape) == [H, W] and conf.type.value_type == pa.uint8()
+    assert np.array_equal(conf.to_numpy_ndarray()[0], rows[0]["conf_bw"])
+    # the PNG bytes decode with an independent decoder, in RGB order
+    png = table.column("img1_png")[0].as_py()
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), rows[0]["img1"])
+    meta = pq.read_metadata(path).metadata
+    assert meta[b"distillflow.format"] == b"1"
+    assert meta[b"distillflow.ensemble_fingerprint"] == FINGERPRINT.encode()
+    assert meta[b"distillflow.alpha1"] == b"0.01" and meta[b"distillflow.alpha2"] == b"0.5"
+    assert meta[b"distillflow.config_hash"] == b"c0ffee"
+    assert meta[b"distillflow.members"] == b'["t0/ckpt-00000100.pt", "t1/ckpt-00000100.pt"]'
+    # metadata given already prefixed and string-encoded (as it is stored) gives the same file metadata
+    prefixed = {"distillflow." + k: (json.dumps(v) if k == "members" else str(v)) for k, v in META.items()}
+    shards.write_shard(tmp_path / "same.parquet", rows, metadata=dict(prefixed, **{"distillflow.format": "1"}))
+    assert pq.read_metadata(tmp_path / "same.parquet").metadata == pq.read_metadata(path).metadata
+    typed = shards.shard_metadata(path)
+    assert typed == {"format": "1", "ensemble_fingerprint": FINGERPRINT, "config_hash": "c0ffee", "alpha1": 0.01,
+                     "alpha2": 0.5, "members": META["members"], "rows": 2}
+
+
+def test_validate_catches_problems(tmp_path):
+    path = tmp_path / "part-2.parquet"
+    info = shards.write_shard(path, _rows(2), metadata=META)
+    assert shards.validate_shard(path, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
+
+    problems = shards.validate_shard(path, expected_fingerprint="0" * 64)
+    assert len(problems) == 1 and problems[0].startswith("fingerprint mismatch")
+
+    good = path.read_bytes()
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0x10
+    path.write_bytes(bytes(flipped))
+    problems = shards.validate_shard(path, expected_sha256=info["sha256"])
+    assert any(p.startswith("sha256 mismatch") for p in problems)
+
+    path.write_bytes(good[: len(good) // 2])
+    problems = shards.validate_shard(path, expected_sha256=info["sha256"])
+    assert any(p.startswith("sha256 mismatch") for p in problems)
+    assert any(p.startswith("unreadable") for p in problems)
+    with pytest.raises(DataError, match="part-2.parquet cannot be read as Parquet"):
+        shards.read_shard(path)
+
+    assert shards.validate_shard(tmp_path / "absent.parquet") == [f"{tmp_path / 'absent.parquet'}: missing"]
+
+    # a Parquet file that is not a shard: schema and metadata problems are reported
+    other = tmp_path / "other.parquet"
+    pq.write_table(pa.table({"sample_id": ["a"], "flow": [1.0]}), other)
+    problems = shards.validate_shard(other)
+    assert any(p.startswith("schema mismatch") for p in problems)
+    assert any(p.startswith("format mismatch") for p in problems)
+    assert any(p.startswith("metadata lacks") for p in problems)
+
+
+def test_damaged_data_page_detected_without_sha(tmp_path):
+    path = tmp_path / "part-3.parquet"
+    shards.write_shard(path, _rows(2), metadata=META)
+    meta = pq.read_metadata(path)
+    names = [meta.row_group(0).column(c).path_in_schema for c in range(meta.num_columns)]
+    chunk = meta.row_group(0).column(names.index("flow_fw.list.element"))
+    data = bytearray(path.read_bytes())
+    data[chunk.data_page_offset + chunk.total_compressed_size // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(DataError, match="part-3.parquet"):
+        shards.read_shard(path)  # page checksums (written by write_shard) catch it
+    assert any(p.startswith("unreadable") for p in shards.validate_shard(path))
+
+
+def test_mixed_sizes_rejected(tmp_path):
+    rows = _rows(2) + _rows(1, size=(8, 8), seed=1)
+    with pytest.raises(ValueError, match=r"12×20 \(rows 0, 1\); 8×8 \(rows 2\)"):
+        shards.write_shard(tmp_path / "mixed.parquet", rows, metadata=META)
+    assert not (tmp_path / "mixed.parquet").exists()
+
+
+def test_bad_rows_and_metadata_rejected(tmp_path):
+    path = tmp_path / "bad.parquet"
+    rows = _rows(1)
+    rows[0]["flow_bw"] = rows[0]["flow_bw"][:, :-1]
+    with pytest.raises(ValueError, match=r"flow_bw must have shape \(12, 20, 2\), got \(12, 19, 2\)"):
+        shards.write_shard(path, rows, metadata=META)
+    rows = _rows(1)
+    rows[0]["conf_fw"] = np.full((H, W), 2, np.uint8)
+    with pytest.raises(ValueError, match="conf_fw must hold 0/1"):
+        shards.write_shard(path, rows, metadata=META)
+    rows = _rows(1)
+    rows[0]["flow_fw"][0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="flow_fw has 1 NaN/Inf"):
+        shards.write_shard(path, rows, metadata=META)
+    with pytest.raises(ValueError, match=r"lacks \['alpha2'\]"):
+        shards.write_shard(path, _rows(1), metadata={k: v for k, v in META.items() if k != "alpha2"})
+    with pytest.raises(ValueError, match="'members' must be a list of checkpoint names"):
+        shards.write_shard(path, _rows(1), metadata=dict(META, members="t0/ckpt-1.pt"))
+    with pytest.raises(ValueError, match="at least one row"):
+        shards.write_shard(path, [], metadata=META)
+    assert not path.exists()
+
+
+class _Killed(BaseException):
+    """Stands in for the process dying mid-write."""
+
+
+def test_interrupted_write_leaves_nothing_new(tmp_path, monkeypatch):
+    path = tmp_path / "part-4.parquet"
+    first = shards.write_shard(path, _rows(1, seed=5), metadata=META)
+    from tasks.io_atomic import atomic_open
+
+    def half_write(target, data):
+        with atomic_open(target, "wb") as fh:
+            fh.write(data[: len(data) // 2])
+            raise _Killed()
+
+    monkeypatch.setattr("tasks.storage.atomic_write_bytes", half_write)
+    with pytest.raises(_Killed):
+        shards.write_shard(path, _rows(2, seed=6), metadata=META)
+    with pytest.raises(_Killed):
+        shards.write_shard(tmp_path / "part-5.parquet", _rows(1), metadata=META)
+    assert sorted(os.listdir(tmp_path)) == ["part-4.parquet"]  # no temp file, no part-5
+    assert shards.validate_shard(path, expected_sha256=first["sha256"]) == []
+
+
+def test_remote_shard_via_mock_uri():
+    root = RunFS.open(f"mock://labels-{uuid.uuid4().hex[:8]}/run")
+    location = root.join("labels", "part-0.parquet")
+    rows = _rows(2, seed=3)
+    info = shards.write_shard(location, rows, metadata=dict(META, stage="teachers"))
+    assert info["path"] == location and root.listdir("labels") == ["part-0.parquet"]
+    assert shards.validate_shard(location, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
+    assert shards.shard_metadata(location)["stage"] == "teachers"
+    back = list(shards.shard_rows(location, decode_images=False))
+    assert np.array_equal(back[1]["flow_bw"], rows[1]["flow_bw"])
+    assert isinstance(back[0]["img1_png"], bytes)
+
+
+def test_flow_spread_reference():
+    members = np.zeros((2, 2, 2, 2), np.float32)
+    members[1, ..., 0] = 2.0  # member flows (0, 0) and (2, 0)
+    assert np.allclose(shards.flow_spread(members), 1.0)  # mean (1, 0): each member is 1 px away
+    rng = np.random.default_rng(1)
+    members = rng.normal(size=(5, 3, 4, 2)).astype(np.float32)
+    ref = np.sqrt(np.mean([np.sum((m - members.mean(0)) ** 2, axis=-1) for m in members], axis=0))
+    assert np.allclose(shards.flow_spread(members), ref, atol=1e-6)
+    with pytest.raises(ValueError, match=r"N×H×W×2, got shape \(3, 4, 2\)"):
+        shards.flow_spread(members[0])
