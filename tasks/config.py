@@ -1,0 +1,415 @@
+"""Typed configuration: dataclasses, presets, YAML files and ``key.path=value`` overrides, and the config hash."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from tasks.errors import ConfigError
+
+PHOTOMETRIC = ("census", "ssim", "brightness")
+SCHEDULES = ("constant", "disrupted")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass
+class ModelConfig:
+    """Which network and how wide (``width`` multiplies every channel count)."""
+
+    arch: str = "irr_pwc"
+    width: float = 1.0
+
+
+@dataclass
+class OptimConfig:
+    """Adam with an optional 'disrupted' schedule (periodic restarts of a step decay), and gradient clipping."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    schedule: str = "constant"
+    #: disrupted schedule: length of one cycle in steps and the decay factor inside a cycle
+    cycle_steps: int = 100000
+    cycle_decay: float = 0.5
+    grad_clip: float = 10.0
+    #: consecutive non-finite steps tolerated before training stops with a NumericalError
+    max_bad_steps: int = 5
+
+
+@dataclass
+class StageConfig:
+    """Settings every training stage shares."""
+
+    steps: int = 1000
+    batch_size: int = 4
+    crop: list[int] = field(default_factory=lambda: [320, 896])
+    ckpt_every: int = 100
+    keep: int = 5
+    log_every: int = 10
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    #: resources of the Ray actor that runs this stage
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+
+
+@dataclass
+class TeacherConfig(StageConfig):
+    """Stage 1: N independent teachers, L1 = Lpho + 0.1·Lsmo after a warm-up on all pixels."""
+
+    count: int = 2
+    photometric: str = "census"
+    smooth_weight: float = 0.1
+    occlusion: bool = True
+    #: fraction of the steps trained with the photometric loss on all pixels (paper: 200k of 800k)
+    warmup_fraction: float = 0.25
+    #: weights of the pyramid levels, finest first (flows[0] is full resolution)
+    level_weights: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25])
+
+
+@dataclass
+class LabelConfig:
+    """Pseudo-label fan-out: the last ``members_per_teacher`` checkpoints of every teacher, averaged."""
+
+    members_per_teacher: int = 5
+    shard_size: int = 8
+    max_in_flight: int = 2
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+
+
+@dataclass
+class TransformConfig:
+    """The challenging transformations of stage 2 (DESIGN §1), each with its probability."""
+
+    superpixel_prob: float = 0.5
+    superpixel_segments: int = 200
+    affine_prob: float = 0.5
+    max_scale: float = 0.1
+    max_rotation_deg: float = 5.0
+    max_translation: float = 0.05
+    downscale_prob: float = 0.2
+    min_downscale: float = 0.7
+    color_prob: float = 0.8
+
+
+@dataclass
+class StudentConfig(StageConfig):
+    """Stage 2: variant 2 (confidence view, default) or variant 1 (occlusion view), initialised from a teacher."""
+
+    variant: int = 2
+    smooth_weight: float = 0.1
+    photometric: str = "census"
+    init_from: str = "teacher0"
+    transforms: TransformConfig = field(default_factory=TransformConfig)
+
+
+@dataclass
+class FinetuneConfig(StageConfig):
+    """Optional supervised fine-tuning on labelled data, then semi-supervised distillation."""
+
+    enabled: bool = False
+    data: list[str] = field(default_factory=list)
+    semi_supervised: bool = False
+    semi_steps: int = 1000
+
+
+@dataclass
+class RayConfig:
+    """Where Ray runs: ``address`` joins a cluster (``auto`` under ``ray job submit``), else a local Ray."""
+
+    address: str | None = None
+    num_cpus: int = 2
+    num_gpus: int = 0
+
+
+@dataclass
+class Config:
+    """The whole pipeline: teachers → labels → student → (finetune) → eval."""
+
+    preset: str = "demo"
+    seed: int = 0
+    device: str = "auto"
+    alpha1: float = 0.01
+    alpha2: float = 0.5
+    train_data: list[str] = field(default_factory=lambda: ["synthetic?split=train"])
+    eval_data: list[str] = field(default_factory=lambda: ["synthetic?split=test"])
+    model: ModelConfig = field(default_factory=ModelConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    student: StudentConfig = field(default_factory=StudentConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Presets
+
+def _preset_tiny() -> dict:
+    """The whole pipeline in about a minute on 2 cores (tests and CI)."""
+    return {
+        "train_data": ["synthetic?split=train&n=16&size=64x96"],
+        "eval_data": ["synthetic?split=test&n=6&size=64x96"],
+        "model": {"width": 0.25},
+        "teacher": {"steps": 30, "batch_size": 2, "crop": [64, 96], "ckpt_every": 5, "log_every": 5,
+                    "optim": {"lr": 3e-4}},
+        "labels": {"shard_size": 4},
+        "student": {"steps": 20, "batch_size": 2, "crop": [64, 96], "ckpt_every": 5, "log_every": 5,
+                    "optim": {"lr": 3e-4}},
+    }
+
+
+def _preset_demo() -> dict:
+    """At most 15 minutes on 2 CPU cores; shows the paper's effect on the synthetic held-out split."""
+    return {
+        "train_data": ["synthetic?split=train&n=160&size=96x128"],
+        "eval_data": ["synthetic?split=test&n=40&size=96x128"],
+        "model": {"width": 0.5},
+        "teacher": {"steps": 600, "batch_size": 4, "crop": [96, 128], "ckpt_every": 50, "log_every": 10,
+                    "optim": {"lr": 3e-4}},
+        "labels": {"shard_size": 16},
+        "student": {"steps": 600, "batch_size": 4, "crop": [80, 112], "ckpt_every": 50, "log_every": 10,
+                    "optim": {"lr": 2e-4}},
+    }
+
+
+def _preset_paper() -> dict:
+    """The paper's settings (for GPU clusters): Adam 1e-4, batch 4, 600k + 600k iterations, KITTI crops."""
+    return {
+        "train_data": ["kitti-raw:/data/kitti-raw"],
+        "eval_data": ["kitti2015:/data/kitti2015", "kitti2012:/data/kitti2012"],
+        "model": {"width": 1.0},
+        "teacher": {"steps": 800000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
+                    "warmup_fraction": 0.25, "num_gpus": 1.0, "num_cpus": 4.0},
+        "labels": {"shard_size": 64, "max_in_flight": 8, "num_gpus": 0.5},
+        "student": {"steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
+                    "num_gpus": 1.0, "num_cpus": 4.0},
+        "ray": {"address": "auto"},
+    }
+
+
+PRESETS = {"tiny": _preset_tiny, "demo": _preset_demo, "paper": _preset_paper}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Building, merging and validating
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp)).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotated type ``tp`` (ints may stand for floats); raise ConfigError if not."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", object)):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], where)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config value {where} = {value!r} should be a list of {_type_name(item_tp)}; "
+                              f"write it as [a, b] in YAML or on the command line")
+        return [_coerce(v, item_tp, f"{where}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    else:
+        return value
+    raise ConfigError(f"config value {where} = {value!r} has the wrong type: expected {_type_name(tp)}, "
+                      f"got {type(value).__name__}. Fix it in the config file or the --set override.")
+
+
+def _from_dict(cls: type, data: dict, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config section {where or '<top>'} should be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {', '.join((where + '.' if where else '') + k for k in unknown)}; "
+                          f"known keys here: {', '.join(sorted(names))}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        key = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = _from_dict(tp, data[f.name], key)
+        else:
+            kwargs[f.name] = _coerce(data[f.name], tp, key)
+    return cls(**kwargs)
+
+
+def _check(cond: bool, where: str, value: Any, rule: str) -> None:
+    if not cond:
+        raise ConfigError(f"config value {where} = {value!r} is out of range: {rule}")
+
+
+def validate(cfg: Config) -> Config:
+    """Range checks that a type check cannot do; raise ConfigError naming the key."""
+    _check(cfg.preset in PRESETS, "preset", cfg.preset, f"one of {', '.join(PRESETS)}")
+    _check(cfg.device in DEVICES, "device", cfg.device, f"one of {', '.join(DEVICES)}")
+    _check(0 <= cfg.alpha1 < 1, "alpha1", cfg.alpha1, "0 <= alpha1 < 1 (paper: 0.01)")
+    _check(cfg.alpha2 >= 0, "alpha2", cfg.alpha2, "alpha2 >= 0 (paper: 0.5)")
+    _check(len(cfg.train_data) > 0, "train_data", cfg.train_data, "at least one dataset SPEC")
+    for name in ("teacher", "student", "finetune"):
+        stage: StageConfig = getattr(cfg, name)
+        _check(stage.steps >= 1, f"{name}.steps", stage.steps, "at least 1")
+        _check(stage.batch_size >= 1, f"{name}.batch_size", stage.batch_size, "at least 1")
+        _check(len(stage.crop) == 2 and min(stage.crop) >= 32, f"{name}.crop", stage.crop,
+               "[height, width], each at least 32 pixels")
+        _check(stage.ckpt_every >= 1, f"{name}.ckpt_every", stage.ckpt_every, "at least 1")
+        _check(stage.keep >= 1, f"{name}.keep", stage.keep, "at least 1")
+        _check(stage.log_every >= 1, f"{name}.log_every", stage.log_every, "at least 1")
+        _check(stage.optim.lr > 0, f"{name}.optim.lr", stage.optim.lr, "lr > 0")
+        _check(stage.optim.schedule in SCHEDULES, f"{name}.optim.schedule", stage.optim.schedule,
+               f"one of {', '.join(SCHEDULES)}")
+        _check(stage.optim.grad_clip >= 0, f"{name}.optim.grad_clip", stage.optim.grad_clip, ">= 0 (0 = off)")
+        _check(stage.optim.max_bad_steps >= 1, f"{name}.optim.max_bad_steps", stage.optim.max_bad_steps, ">= 1")
+        _check(stage.optim.cycle_steps >= 1, f"{name}.optim.cycle_steps", stage.optim.cycle_steps, ">= 1")
+        _check(stage.num_cpus > 0, f"{name}.num_cpus", stage.num_cpus, "> 0")
+        _check(stage.num_gpus >= 0, f"{name}.num_gpus", stage.num_gpus, ">= 0")
+    t = cfg.teacher
+    _check(t.count >= 1, "teacher.count", t.count, "at least 1")
+    _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
+    _check(0 <= t.warmup_fraction < 1, "teacher.warmup_fraction", t.warmup_fraction, "0 <= fraction < 1")
+    _check(len(t.level_weights) >= 1 and all(w >= 0 for w in t.level_weights), "teacher.level_weights",
+           t.level_weights, "a non-empty list of weights >= 0")
+    _check(t.keep >= 1, "teacher.keep", t.keep, "at least 1")
+    s = cfg.student
+    _check(s.variant in (1, 2), "student.variant", s.variant, "1 (occlusion view) or 2 (confidence view)")
+    _check(s.photometric in PHOTOMETRIC, "student.photometric", s.photometric, f"one of {', '.join(PHOTOMETRIC)}")
+    tr = s.transforms
+    for key in ("superpixel_prob", "affine_prob", "downscale_prob", "color_prob"):
+        _check(0 <= getattr(tr, key) <= 1, f"student.transforms.{key}", getattr(tr, key), "a probability in [0, 1]")
+    _check(0 < tr.min_downscale <= 1, "student.transforms.min_downscale", tr.min_downscale, "in (0, 1]")
+    lb = cfg.labels
+    _check(lb.members_per_teacher >= 1, "labels.members_per_teacher", lb.members_per_teacher, "at least 1")
+    _check(lb.members_per_teacher <= t.keep, "labels.members_per_teacher", lb.members_per_teacher,
+           f"at most teacher.keep = {t.keep} (only that many checkpoints are kept)")
+    _check(lb.shard_size >= 1, "labels.shard_size", lb.shard_size, "at least 1")
+    _check(lb.max_in_flight >= 1, "labels.max_in_flight", lb.max_in_flight, "at least 1")
+    _check(cfg.ray.num_cpus >= 1, "ray.num_cpus", cfg.ray.num_cpus, "at least 1")
+    if cfg.finetune.enabled:
+        _check(len(cfg.finetune.data) > 0, "finetune.data", cfg.finetune.data,
+               "labelled dataset SPECs when finetune.enabled is true")
+    return cfg
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Split ``a.b.c=value``; the value is parsed as YAML (so ``3``, ``1e-4``, ``[64, 96]``, ``true`` work)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} should look like key.path=value, e.g. teacher.steps=100")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {text!r}: cannot parse the value {raw!r} ({exc})") from None
+    return key.strip().split("."), value
+
+
+def _nest(path: list[str], value: Any) -> dict:
+    out: dict = {}
+    cur = out
+    for part in path[:-1]:
+        cur = cur.setdefault(part, {})
+    cur[path[-1]] = value
+    return out
+
+
+def load_config(*, preset: str | None = None, file: str | Path | None = None,
+                overrides: list[str] | None = None) -> Config:
+    """Defaults ← preset ← YAML file ← overrides, type-checked and range-checked."""
+    data: dict = {}
+    file_data: dict = {}
+    if file is not None:
+        path = Path(file)
+        if not path.is_file():
+            raise ConfigError(f"config file {path} does not exist; pass an existing YAML file to --config")
+        try:
+            file_data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
+        if not isinstance(file_data, dict):
+            raise ConfigError(f"config file {path} should hold a mapping of sections, got {type(file_data).__name__}")
+    name = preset or file_data.get("preset") or "demo"
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    data = _deep_merge(PRESETS[name](), file_data)
+    data["preset"] = name
+    for text in overrides or []:
+        path_parts, value = parse_override(text)
+        data = _deep_merge(data, _nest(path_parts, value))
+    return validate(_from_dict(Config, data, ""))
+
+
+def to_dict(cfg: Config) -> dict:
+    """Plain nested dict (YAML/JSON-able)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict) -> Config:
+    """Inverse of :func:`to_dict`, with the same checks as :func:`load_config`."""
+    return validate(_from_dict(Config, data, ""))
+
+
+def dump_yaml(cfg: Config) -> str:
+    """The resolved config as YAML text."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+#: keys that do not change what is trained: where it runs, what it is evaluated on, how many teachers (adding one
+#: trains only the new one), resources
+_UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
+for _stage in ("teacher", "student", "finetune"):
+    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every")}
+_UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
+
+
+def _strip(data: dict, prefix: tuple = ()) -> dict:
+    out = {}
+    for key, value in data.items():
+        path = prefix + (key,)
+        if path in _UNHASHED:
+            continue
+        out[key] = _strip(value, path) if isinstance(value, dict) else value
+    return out
+
+
+def config_hash(cfg: Config, *, section: str | None = None) -> str:
+    """sha256 (16 hex) of what determines the results; ``section`` narrows it (e.g. 'teacher' for stage 1)."""
+    data = _strip(to_dict(cfg))
+    if section is not None:
+        keep = {"seed", "alpha1", "alpha2", "model", "train_data", section}
+        data = {k: v for k, v in data.items() if k in keep}
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

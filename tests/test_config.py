@@ -1,0 +1,78 @@
+"""Typed config: presets, YAML files, overrides, range checks and the hash that guards resumption."""
+
+from __future__ import annotations
+
+import pytest
+
+from tasks.config import PRESETS, config_hash, dump_yaml, from_dict, load_config, to_dict
+from tasks.errors import ConfigError
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_load_and_round_trip(preset):
+    cfg = load_config(preset=preset)
+    assert cfg.preset == preset
+    assert from_dict(to_dict(cfg)) == cfg
+
+
+def test_file_then_overrides_take_precedence(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("preset: tiny\nteacher:\n  steps: 11\n  optim:\n    lr: 0.001\n")
+    cfg = load_config(file=path, overrides=["teacher.steps=13", "student.crop=[64, 80]", "model.width=0.5"])
+    assert cfg.preset == "tiny"
+    assert cfg.teacher.steps == 13
+    assert cfg.teacher.optim.lr == pytest.approx(1e-3)
+    assert cfg.student.crop == [64, 80]
+    assert cfg.model.width == 0.5
+    # the preset's other values survive the partial file
+    assert cfg.teacher.batch_size == PRESETS["tiny"]()["teacher"]["batch_size"]
+
+
+@pytest.mark.parametrize("override, words", [
+    ("teacher.steps=abc", ["teacher.steps", "expected int"]),
+    ("teacher.stepz=3", ["unknown config key", "teacher.stepz", "steps"]),
+    ("teacher.steps=0", ["teacher.steps", "at least 1"]),
+    ("student.variant=3", ["student.variant", "1 (occlusion view) or 2"]),
+    ("teacher.photometric=ncc", ["teacher.photometric", "census"]),
+    ("labels.members_per_teacher=9", ["members_per_teacher", "teacher.keep"]),
+    ("teacher.crop=[16, 16]", ["teacher.crop", "at least 32"]),
+    ("model.width=true", ["model.width", "expected float"]),
+    ("nonsense", ["key.path=value"]),
+])
+def test_bad_values_name_the_key(override, words):
+    with pytest.raises(ConfigError) as info:
+        load_config(preset="tiny", overrides=[override])
+    for w in words:
+        assert w in str(info.value)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(file=tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("teacher: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(file=bad)
+    with pytest.raises(ConfigError, match="unknown preset"):
+        load_config(preset="huge")
+
+
+def test_hash_ignores_where_it_runs_but_not_what_it_trains():
+    base = load_config(preset="tiny")
+    same = load_config(preset="tiny", overrides=["ray.num_cpus=8", "teacher.count=3", "teacher.num_cpus=2",
+                                                 "eval_data=[\"synthetic?split=test&n=2\"]"])
+    assert config_hash(base) == config_hash(same)
+    other = load_config(preset="tiny", overrides=["teacher.steps=31"])
+    assert config_hash(base) != config_hash(other)
+    assert config_hash(base, section="teacher") != config_hash(other, section="teacher")
+    # a student-only change leaves the teachers' hash alone, so finished teachers are reused
+    student = load_config(preset="tiny", overrides=["student.steps=99"])
+    assert config_hash(base, section="teacher") == config_hash(student, section="teacher")
+    assert config_hash(base, section="student") != config_hash(student, section="student")
+
+
+def test_dump_yaml_reloads(tmp_path):
+    cfg = load_config(preset="demo", overrides=["seed=3"])
+    path = tmp_path / "resolved.yaml"
+    path.write_text(dump_yaml(cfg))
+    assert load_config(file=path) == cfg
