@@ -1,0 +1,247 @@
+"""Challenging transformations: flow vectors follow the geometry, occlusion/confidence follow the crop, reproducible."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from tasks import geometry as geo
+from tasks import transforms as T
+from tasks.synthetic import SyntheticScenes
+
+H, W = 96, 128
+
+
+@pytest.fixture(scope="module")
+def samples() -> list[dict]:
+    ds = SyntheticScenes(n=3, size=(H, W), seed=4, split="test")
+    return [T.to_sample_dict(ds[i], conf_from_occ=True) for i in range(3)]
+
+
+def ref_warp(img: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Independent backward warp with scipy (clamped border) and the in-image mask of the sample points."""
+    h, w = flow.shape[:2]
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    yy, xx = y + flow[..., 1], x + flow[..., 0]
+    out = np.stack([ndimage.map_coordinates(img[..., c].astype(np.float64), [yy, xx], order=1, mode="nearest")
+                    for c in range(img.shape[2])], axis=-1)
+    return out, (xx >= 0) & (xx <= w - 1) & (yy >= 0) & (yy <= h - 1)
+
+
+def photometric_error(s: dict, direction: str) -> tuple[float, float, float]:
+    """(mean warp error on confident pixels, confident share, mean error without warping) for one direction."""
+    target, other, flow, conf = ((s["img1"], s["img2"], s["flow_fw"], s["conf_fw"]) if direction == "fw"
+                                 else (s["img2"], s["img1"], s["flow_bw"], s["conf_bw"]))
+    warped, inside = ref_warp(other, flow)
+    m = conf & inside
+    return (float(np.abs(warped - target).mean(-1)[m].mean()), float(m.mean()),
+            float(np.abs(other - target).mean(-1)[m].mean()))
+
+
+GEOMETRIC = {
+    "crop": T.RandomCrop((64, 96)),
+    "affine": T.RandomAffine(),
+    "downscale": T.RandomDownscale((0.6, 0.85)),
+    "flip": T.RandomFlip(horizontal=1.0, vertical=1.0),
+    "challenging": T.challenging_transforms((64, 96), color=False, superpixels=False),
+}
+
+
+@pytest.mark.parametrize("name", sorted(GEOMETRIC))
+@pytest.mark.parametrize("direction", ["fw", "bw"])
+def test_transformed_flow_still_warps_frame2_onto_frame1(samples, name, direction):
+    for k, s in enumerate(samples):
+        before, share_before, _ = photometric_error(s, direction)
+        out = GEOMETRIC[name](s, np.random.default_rng(100 + k))
+        after, share_after, raw_after = photometric_error(out, direction)
+        assert after <= 2.0 * before + 0.005, (name, k, before, after)
+        assert after < 0.3 * raw_after and share_after > 0.6, (name, k, after, raw_after, share_after)
+
+
+def test_geometric_outputs_keep_dtypes_and_shapes(samples):
+    s = dict(samples[0], valid=np.ones((H, W), bool))
+    for name, t in GEOMETRIC.items():
+        out = t(s, np.random.default_rng(0))
+        h, w = out["img1"].shape[:2]
+        if name in ("crop", "challenging"):
+            assert (h, w) == (64, 96)
+        for key in ("img1", "img2", "flow_fw", "flow_bw"):
+            assert out[key].dtype == np.float32 and out[key].shape == (h, w, out[key].shape[2]), (name, key)
+        for key in ("conf_fw", "conf_bw", "valid"):
+            assert out[key].dtype == bool and out[key].shape == (h, w), (name, key)
+    assert samples[0]["img1"].shape == (H, W, 3)  # the input is not modified
+
+
+def test_affine_transforms_flow_vectors_exactly():
+    rng = np.random.default_rng(1)
+    u, v = 3.25, -1.5
+    s = {"img1": rng.random((H, W, 3), dtype=np.float32), "img2": rng.random((H, W, 3), dtype=np.float32),
+         "flow_fw": np.broadcast_to(np.float32([u, v]), (H, W, 2)).copy(),
+         "flow_bw": np.broadcast_to(np.float32([-u, -v]), (H, W, 2)).copy()}
+    t = T.RandomAffine(rotation=20.0, relative_rotation=3.0)
+    a1, a2 = t.matrices(np.random.default_rng(9), H, W)
+    out = t(s, np.random.default_rng(9))
+    m1, m2 = np.vstack([a1, [0, 0, 1]]), np.vstack([a2, [0, 0, 1]])
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    q = np.stack([x, y, np.ones_like(x)], -1)
+    p = q @ np.linalg.inv(m1).T  # p = A1⁻¹ q
+    expected_fw = (p + [u, v, 0]) @ m2.T - q  # A2(p + w) − q
+    p2 = q @ np.linalg.inv(m2).T
+    expected_bw = (p2 + [-u, -v, 0]) @ m1.T - q  # A1(p + wb) − q
+    np.testing.assert_allclose(out["flow_fw"], expected_fw[..., :2], atol=1e-4)
+    np.testing.assert_allclose(out["flow_bw"], expected_bw[..., :2], atol=1e-4)
+    assert not np.allclose(expected_fw[..., :2], [u, v], atol=0.1)  # the vectors really changed
+
+
+def test_flip_mirrors_images_and_flips_flow_signs(samples):
+    s = samples[1]
+    out = T.RandomFlip(horizontal=1.0, vertical=0.0)(s, np.random.default_rng(0))
+    assert np.array_equal(out["img1"], s["img1"][:, ::-1]) and np.array_equal(out["img2"], s["img2"][:, ::-1])
+    np.testing.assert_allclose(out["flow_fw"][..., 0], -s["flow_fw"][:, ::-1, 0], atol=1e-5)
+    np.testing.assert_allclose(out["flow_fw"][..., 1], s["flow_fw"][:, ::-1, 1], atol=1e-5)
+    assert np.array_equal(out["conf_fw"], s["conf_fw"][:, ::-1])
+    out = T.RandomFlip(horizontal=0.0, vertical=1.0)(s, np.random.default_rng(0))
+    np.testing.assert_allclose(out["flow_bw"][..., 1], -s["flow_bw"][::-1, :, 1], atol=1e-5)
+    np.testing.assert_allclose(out["flow_bw"][..., 0], s["flow_bw"][::-1, :, 0], atol=1e-5)
+    same = T.RandomFlip(horizontal=0.0, vertical=0.0)(s, np.random.default_rng(0))
+    assert np.array_equal(same["flow_fw"], s["flow_fw"])
+
+
+def test_crop_hallucinates_occlusion_and_keeps_flow(samples):
+    s = dict(samples[0])
+    s["occ_fw"] = ~s.pop("conf_fw")  # occlusion view for frame 1, confidence view for frame 2
+    rng = np.random.default_rng(5)
+    y0, x0 = int(rng.integers(0, H - 48 + 1)), int(rng.integers(0, W - 64 + 1))  # the draws RandomCrop makes
+    out = T.RandomCrop((48, 64))(s, np.random.default_rng(5))
+    win = (slice(y0, y0 + 48), slice(x0, x0 + 64))
+    assert np.array_equal(out["img1"], s["img1"][win]) and np.array_equal(out["img2"], s["img2"][win])
+    assert np.array_equal(out["flow_fw"], s["flow_fw"][win])  # the teacher's flow is kept everywhere
+    y, x = np.mgrid[0:48, 0:64]
+    tx, ty = x + out["flow_fw"][..., 0], y + out["flow_fw"][..., 1]
+    leaves = (tx < -0.5) | (tx >= 63.5) | (ty < -0.5) | (ty >= 47.5)
+    assert leaves.sum() > 20 and (leaves & ~s["occ_fw"][win]).sum() > 20  # new occlusions appear
+    assert np.array_equal(out["occ_fw"], s["occ_fw"][win] | leaves)
+    tx, ty = x + out["flow_bw"][..., 0], y + out["flow_bw"][..., 1]
+    leaves_bw = (tx < -0.5) | (tx >= 63.5) | (ty < -0.5) | (ty >= 47.5)
+    assert np.array_equal(out["conf_bw"], s["conf_bw"][win] & ~leaves_bw)
+
+
+def test_crop_larger_than_image_names_shapes(samples):
+    with pytest.raises(ValueError, match=r"\(128, 64\).*\(96, 128, 3\)"):
+        T.RandomCrop((128, 64))(samples[0], np.random.default_rng(0))
+
+
+def test_sample_checks_name_keys_and_shapes(samples):
+    bad = dict(samples[0], flow_fw=np.zeros((H, W - 1, 2), np.float32))
+    with pytest.raises(ValueError, match=r"flow_fw.*\(96, 127, 2\)"):
+        T.RandomCrop(32)(bad, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="spread"):
+        T.RandomCrop(32)(dict(samples[0], spread=np.zeros((H, W), np.float32)), np.random.default_rng(0))
+    out = T.RandomCrop(32)(dict(samples[0], sample_id="x/1"), np.random.default_rng(0))
+    assert out["sample_id"] == "x/1"
+
+
+def test_downscale_scales_flow_and_respects_min_size(samples):
+    s = samples[2]
+    out = T.RandomDownscale((0.5, 0.5))(s, np.random.default_rng(0))
+    assert out["img1"].shape == (48, 64, 3)
+    # at the new pixel q, p = 2q + 0.5: the vector is half the (bilinearly sampled) old one
+    y, x = np.mgrid[0:48, 0:64]
+    old = geo.bilinear_sample(s["flow_fw"], 2 * x + 0.5, 2 * y + 0.5, padding="border")
+    np.testing.assert_allclose(out["flow_fw"], 0.5 * old, atol=1e-4)
+    kept = T.RandomDownscale((0.3, 0.4), min_size=(64, 96))(s, np.random.default_rng(0))
+    assert kept["img1"].shape[0] >= 64 and kept["img1"].shape[1] >= 96
+
+
+def test_sparse_valid_keeps_original_measurements(samples):
+    rng = np.random.default_rng(3)
+    s = dict(samples[0])
+    del s["conf_fw"], s["conf_bw"], s["flow_bw"]
+    s["valid"] = rng.random((H, W)) < 0.2
+    out = T.RandomDownscale((0.7, 0.7))(s, np.random.default_rng(0))
+    scale = np.float32([out["img1"].shape[1] / W, out["img1"].shape[0] / H])
+    originals = {tuple(np.round(v, 4)) for v in s["flow_fw"][s["valid"]] * scale}  # A(p + w) − A(p) = S w
+    got = out["flow_fw"][out["valid"]]
+    assert out["valid"].sum() > 100
+    assert all(tuple(np.round(v, 4)) in originals for v in got[:300])
+
+
+def test_superpixel_noise_changes_only_chosen_segments_of_frame2(samples):
+    s = samples[0]
+    t = T.SuperpixelNoise(n_segments=200, n_min=8, n_max=16)
+    mask = t.segment_mask(s["img2"], np.random.default_rng(11))
+    out = t(s, np.random.default_rng(11))
+    changed = np.any(out["img2"] != s["img2"], axis=-1)
+    assert changed.any() and not (changed & ~mask).any()
+    assert changed.sum() > 0.9 * mask.sum()
+    from skimage.segmentation import slic
+    seg = slic(s["img2"].astype(np.float64), n_segments=200, compactness=10.0, start_label=0, channel_axis=-1)
+    assert 8 <= np.unique(seg[mask]).size <= 16
+    assert all(np.all(mask[seg == label]) for label in np.unique(seg[mask]))  # whole segments
+    for key in ("img1", "flow_fw", "flow_bw", "conf_fw", "conf_bw"):
+        assert out[key] is s[key]  # the teacher's label and frame 1 stay
+    assert out["img2"].dtype == np.float32 and 0 <= out["img2"].min() and out["img2"].max() <= 1
+
+
+def test_color_jitter_keeps_flow_and_range(samples):
+    s = samples[1]
+    t = T.ColorJitter()
+    out = t(s, np.random.default_rng(2))
+    for key in ("flow_fw", "flow_bw", "conf_fw", "conf_bw"):
+        assert out[key] is s[key]
+    for key in ("img1", "img2"):
+        assert out[key].dtype == np.float32 and out[key].shape == s[key].shape
+        assert 0 <= out[key].min() and out[key].max() <= 1 and not np.allclose(out[key], s[key], atol=0.01)
+    # same parameters on both frames: identical inputs stay identical without per-frame jitter
+    twin = {"img1": s["img1"], "img2": s["img1"].copy()}
+    out = T.ColorJitter(per_frame=0.0)(twin, np.random.default_rng(4))
+    assert np.array_equal(out["img1"], out["img2"])
+    # each knob alone does what it says: brightness 0.5 halves, gamma 2 squares
+    half = T.ColorJitter(brightness=(0.5, 0.5), contrast=None, saturation=None, hue=None, gamma=None, per_frame=0.0)
+    np.testing.assert_allclose(half(twin, np.random.default_rng(0))["img1"], 0.5 * s["img1"], atol=1e-6)
+    sq = T.ColorJitter(brightness=None, contrast=None, saturation=None, hue=None, gamma=(2.0, 2.0), per_frame=0.0)
+    np.testing.assert_allclose(sq(twin, np.random.default_rng(0))["img1"], s["img1"] ** 2, atol=1e-6)
+
+
+def test_challenging_transforms_are_reproducible(samples):
+    t = T.challenging_transforms((64, 96))
+    a = t(samples[0], np.random.default_rng(21))
+    b = t(samples[0], np.random.default_rng(21))
+    c = t(samples[0], np.random.default_rng(22))
+    for key in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw"):
+        assert np.array_equal(a[key], b[key]), key
+        assert a[key].shape[:2] == (64, 96)
+    assert not np.array_equal(a["img2"], c["img2"])
+    std = T.standard_augmentations((64, 96))(samples[0], np.random.default_rng(0))
+    assert std["img1"].shape == (64, 96, 3) and std["flow_fw"].dtype == np.float32
+
+
+def test_random_apply_and_float_sparse_valid(samples):
+    s = samples[0]
+    always = T.RandomApply(T.RandomFlip(horizontal=1.0), p=1.0)(s, np.random.default_rng(0))
+    never = T.RandomApply(T.RandomFlip(horizontal=1.0), p=0.0)(s, np.random.default_rng(0))
+    assert np.array_equal(always["img1"], s["img1"][:, ::-1]) and np.array_equal(never["img1"], s["img1"])
+    applied = [not np.array_equal(T.RandomApply(T.RandomFlip(horizontal=1.0), p=0.5)(s, np.random.default_rng(k))
+                                  ["img1"], s["img1"]) for k in range(40)]
+    assert 8 <= sum(applied) <= 32
+    with pytest.raises(ValueError, match="probability"):
+        T.RandomApply(T.RandomFlip(), p=1.5)(s, np.random.default_rng(0))
+    # a float32 0/1 valid (as the fine-tuning stage passes it) is sparse too: vectors are scaled originals
+    valid = (np.random.default_rng(1).random((H, W)) < 0.3).astype(np.float32)
+    out = T.RandomDownscale((0.75, 0.75))(
+        {"img1": s["img1"], "img2": s["img2"], "flow_fw": s["flow_fw"], "valid": valid}, np.random.default_rng(0))
+    assert out["valid"].dtype == np.float32 and set(np.unique(out["valid"])) <= {0.0, 1.0}
+    scale = np.float32([out["img1"].shape[1] / W, out["img1"].shape[0] / H])
+    originals = {tuple(np.round(v, 4)) for v in s["flow_fw"][valid > 0] * scale}
+    assert all(tuple(np.round(v, 4)) in originals for v in out["flow_fw"][out["valid"] > 0][:300])
+
+
+def test_hallucinated_occlusion():
+    student = np.array([[1, 1], [0, 0.5]], np.float32)
+    teacher = np.array([[0, 1], [1, 0.25]], np.float32)
+    np.testing.assert_allclose(T.hallucinated_occlusion(student, teacher), [[1, 0], [0, 0.25]])
+    out = T.hallucinated_occlusion(np.array([True, False]), np.array([False, False]))
+    assert out.dtype == np.float32 and out.tolist() == [1.0, 0.0]
+    with pytest.raises(ValueError, match=r"\(2,\).*\(3,\)"):
+        T.hallucinated_occlusion(np.zeros(2), np.zeros(3))
