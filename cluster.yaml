@@ -1,0 +1,54 @@
+# Ray cluster launcher config for DistillFlow: one CPU head (driver, labelling tasks) and GPU workers
+# (teacher and student actors). Start it with `ray up cluster.yaml`, then submit the job:
+#   ray job submit --address http://<head>:8265 --working-dir . -- distillflow run --preset paper --run-dir s3://bucket/run
+cluster_name: distillflow
+
+max_workers: 4
+upscaling_speed: 1.0
+idle_timeout_minutes: 10
+
+provider:
+  type: aws
+  region: us-west-2
+  cache_stopped_nodes: false
+
+auth:
+  ssh_user: ubuntu
+
+available_node_types:
+  head:
+    resources: {"CPU": 8}
+    node_config:
+      InstanceType: m5.2xlarge
+      ImageId: latest_dlami  # Ray resolves the region's newest AWS Deep Learning AMI (CUDA drivers)
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 200}
+  gpu_worker:
+    min_workers: 0
+    max_workers: 4
+    resources: {"CPU": 8, "GPU": 1}
+    node_config:
+      InstanceType: g5.2xlarge
+      ImageId: latest_dlami
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 200}
+
+head_node_type: head
+
+file_mounts:
+  /home/ubuntu/distillflow: .
+
+# Install this project (its CUDA torch from PyPI on the GPU image) on every node.
+setup_commands:
+  - python3 -m pip install -U pip
+  - python3 -m pip install -e /home/ubuntu/distillflow
+
+head_start_ray_commands:
+  - ray stop
+  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
+
+worker_start_ray_commands:
+  - ray stop
+  - ray start --address=$RAY_HEAD_IP:6379

@@ -1,0 +1,138 @@
+"""The Ray side: teacher and student actors, the pseudo-label task, and starting / joining Ray.
+
+Everything here only forwards to ``tasks/``; paths (never tensors or state dicts) cross the object store.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import asdict
+
+import ray
+
+#: how often Ray restarts a dead actor, and retries the call it was running (it then resumes from its checkpoint)
+MAX_RESTARTS = 3
+
+
+def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None) -> bool:
+    """Join ``address`` (or RAY_ADDRESS, as under ``ray job submit``), else start a local Ray on 127.0.0.1 with no
+    dashboard. Returns True when this call started Ray (the caller shuts it down)."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS")
+    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}}
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=True)
+        return True
+    ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+             runtime_env=env, log_to_driver=True)
+    return True
+
+
+def _set_threads() -> int:
+    """torch threads = the CPUs Ray assigned to this worker (a reused worker may hold a stale count)."""
+    import torch
+
+    cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
+    n = max(1, int(round(cpus)))
+    torch.set_num_threads(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    return n
+
+
+class _StageActor:
+    """A training stage in an actor; ``progress()`` answers while ``train()`` runs (two concurrent calls)."""
+
+    def __init__(self, cfg_dict: dict):
+        from tasks.config import from_dict
+
+        self.cfg = from_dict(cfg_dict)
+        self.threads = _set_threads()
+        self._progress: dict | None = None
+        self._lock = threading.Lock()
+        self._warnings: list[str] = []
+
+    def _on_progress(self, p) -> None:
+        with self._lock:
+            self._progress = asdict(p)
+
+    def _warn(self, message: str) -> None:
+        with self._lock:
+            self._warnings.append(message)
+
+    def progress(self) -> dict | None:
+        """The latest progress report (step, steps, loss, eta_s, terms)."""
+        with self._lock:
+            return dict(self._progress) if self._progress else None
+
+    def take_warnings(self) -> list[str]:
+        """Warnings since the last call (e.g. a corrupt checkpoint skipped)."""
+        with self._lock:
+            out, self._warnings = self._warnings, []
+            return out
+
+    def pid(self) -> int:
+        """The worker process id (the fault-injection tests kill it)."""
+        return os.getpid()
+
+
+@ray.remote(max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS, max_concurrency=2)
+class TeacherActor(_StageActor):
+    """Stage 1 for one teacher: trains (or resumes) into ``RUN/teachers/t<i>``, keeping the last checkpoints."""
+
+    def __init__(self, cfg_dict: dict, index: int, out_dir: str):
+        super().__init__(cfg_dict)
+        self.index, self.out_dir = index, out_dir
+
+    def train(self, stop_after: int | None = None) -> dict:
+        """Train to the configured step count from the newest valid checkpoint; returns the TrainResult as a dict."""
+        from tasks.stages import train_teacher
+
+        result = train_teacher(self.cfg, self.index, self.out_dir, on_progress=self._on_progress,
+                               stop_after=stop_after, warn=self._warn)
+        return asdict(result)
+
+
+@ray.remote(max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS, max_concurrency=2)
+class StudentActor(_StageActor):
+    """Stage 2 (and the fine-tuning stages): trains on the Parquet shards into its stage folder."""
+
+    def train(self, shard_paths: list[str], init_checkpoint: str | None, out_dir: str,
+              stage_hash: str | None = None, stop_after: int | None = None) -> dict:
+        """Train (or resume) the student; returns the TrainResult as a dict."""
+        from tasks.stages import train_student
+
+        result = train_student(self.cfg, shard_paths, init_checkpoint, out_dir, stage_hash=stage_hash,
+                               on_progress=self._on_progress, stop_after=stop_after, warn=self._warn)
+        return asdict(result)
+
+    def finetune(self, init_checkpoint: str, out_dir: str, self_annotated: list[str] | None = None,
+                 stage_hash: str | None = None) -> dict:
+        """Supervised fine-tuning (or, with self-annotated shards, semi-supervised distillation)."""
+        from tasks.stages import train_finetune
+
+        result = train_finetune(self.cfg, init_checkpoint, out_dir, self_annotated=self_annotated,
+                                stage_hash=stage_hash, on_progress=self._on_progress, warn=self._warn)
+        return asdict(result)
+
+
+@ray.remote(max_retries=2)
+def label_shard_task(cfg_dict: dict, members: list[str], items: list[list], out_path: str,
+                     metadata: dict) -> dict:
+    """Pseudo-label one shard: load the ensemble once, label its pairs, write the Parquet file atomically."""
+    from tasks.labeling import label_shard
+
+    _set_threads()
+    return label_shard(cfg_dict, members, items, out_path, metadata)
+
+
+def kill(actors) -> None:
+    """Free the actors' CPUs now (an actor holds its resources for life)."""
+    for a in actors:
+        try:
+            ray.kill(a, no_restart=True)
+        except Exception:  # already dead
+            pass
+

@@ -1,0 +1,158 @@
+"""The ``distillflow`` command line (DESIGN §3): run | teachers | label | student | finetune | eval | infer | bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from tasks.errors import DistillFlowError
+
+STAGES = ("teachers", "label", "student", "finetune")
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=("tiny", "demo", "paper"), help="configuration preset (default: demo)")
+    p.add_argument("--config", metavar="FILE", help="YAML config file (overrides the preset)")
+    p.add_argument("--run-dir", metavar="DIR", default=None,
+                   help="run directory, local path or pyarrow.fs URI such as s3://bucket/run (default: runs/<preset>)")
+    p.add_argument("--data", metavar="SPEC", action="append", default=None,
+                   help="unlabelled training data, repeatable (default: the synthetic training split)")
+    p.add_argument("--eval", metavar="SPEC", action="append", default=None,
+                   help="benchmark to evaluate on, repeatable (default: the synthetic held-out split)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="config override, e.g. --set teacher.steps=200 (repeatable)")
+    p.add_argument("--teachers", type=int, metavar="N", help="number of teachers (a larger N trains only the new ones)")
+    p.add_argument("--allow-partial", action="store_true", help="label with the teachers finished so far")
+    p.add_argument("--force", action="store_true", help="reuse a run directory made with another config")
+    p.add_argument("--address", help="Ray address to join (default: start a local Ray; 'auto' under ray job submit)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default from the config: 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="distillflow",
+        description="Self-supervised optical flow by distillation (DistillFlow) on Ray: teachers → pseudo-labels → "
+                    "student → eval.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of user errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("run", help="the whole pipeline (resumable): teachers → labels → student → (finetune) → eval")
+    _add_config_args(p)
+    for stage, text in (("teachers", "stage 1: train the teacher ensemble"),
+                        ("label", "pseudo-label the training data with the ensemble into Parquet shards"),
+                        ("student", "stage 2: train the student on the shards"),
+                        ("finetune", "optional supervised fine-tuning and semi-supervised distillation")):
+        _add_config_args(sub.add_parser(stage, help=text))
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint or a classical baseline on a labelled dataset")
+    p.add_argument("--dataset", required=True, metavar="SPEC", help="e.g. middlebury:ROOT, sintel:ROOT?pass=clean")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint", metavar="PATH", help="a distillflow checkpoint (ckpt-*.pt)")
+    g.add_argument("--method", choices=("zero", "dis", "farneback"), help="a classical baseline")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+
+    p = sub.add_parser("infer", help="flow of one image pair with a checkpoint")
+    p.add_argument("--checkpoint", required=True, metavar="PATH")
+    p.add_argument("img1")
+    p.add_argument("img2")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.flo, or OUT.png for KITTI 16-bit flow")
+    p.add_argument("--vis", metavar="OUT.png", help="also write the flow as a colour-wheel picture")
+    p.add_argument("--confidence", metavar="OUT.png", help="also write the fw-bw confidence mask (white = confident)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+
+    p = sub.add_parser("bench", help="performance benchmarks (ratios measured in one run)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="small sizes (a smoke run of every benchmark)")
+    return parser
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from tasks.datasets import open_dataset
+    from tasks.evaluate import evaluate, format_table
+
+    dataset = open_dataset(args.dataset)
+    if args.method is not None:
+        from tasks.baselines import classical_flow
+
+        method = args.method
+        predict = lambda s: classical_flow(method, s.img1, s.img2)  # noqa: E731
+    else:
+        from tasks.infer import FlowPredictor
+
+        method = f"checkpoint:{args.checkpoint}"
+        predict = FlowPredictor(args.checkpoint, device=args.device)
+    result = evaluate(dataset, predict, method=method, progress=not args.json)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_table(result))
+    return 0
+
+
+def _cmd_infer(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tasks.flow_io import read_image, write_flo, write_image, write_kitti_flow
+    from tasks.flow_vis import save_flow_png
+    from tasks.infer import FlowPredictor
+
+    img1, img2 = read_image(args.img1), read_image(args.img2)
+    if img1.shape != img2.shape:
+        raise DistillFlowError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
+                               f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
+    out = FlowPredictor(args.checkpoint, device=args.device).predict(img1, img2)
+    if args.output.lower().endswith(".png"):
+        write_kitti_flow(args.output, out["flow"])
+    else:
+        write_flo(args.output, out["flow"])
+    if args.vis:
+        save_flow_png(args.vis, out["flow"])
+    if args.confidence:
+        conf = (~out["occ"]).astype(np.float32)
+        write_image(args.confidence, np.repeat(conf[..., None], 3, axis=2))
+    h, w = out["flow"].shape[:2]
+    print(f"wrote {args.output} ({w}×{h}), occluded {100 * out['occ'].mean():.1f} % of pixels")
+    return 0
+
+
+def _cmd_pipeline(args: argparse.Namespace) -> int:
+    from orchestrator import driver
+
+    return driver.main(args)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from orchestrator import bench
+
+    return bench.main(args)
+
+
+COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "bench": _cmd_bench, "run": _cmd_pipeline,
+            **{s: _cmd_pipeline for s in STAGES}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script; user errors print one paragraph and exit non-zero."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except DistillFlowError as exc:
+        if args.debug:
+            raise
+        print(f"distillflow {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"distillflow {args.command}: interrupted; run the same command again to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

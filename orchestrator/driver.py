@@ -1,0 +1,356 @@
+"""The driver: ``distillflow run`` = teachers → labels → student → (finetune → self-annotate → semi) → eval.
+
+Each stage reads what the run directory already holds and does only what is missing, so rerunning any command
+continues where it stopped:
+
+- teachers: a finished teacher (``state.json`` finished, same stage hash) is skipped; an unfinished one resumes from
+  its newest valid checkpoint; a larger ``--teachers`` trains only the new ones;
+- labels: a shard is redone only when it is missing, fails its sha256 / schema check, or was made by another
+  ensemble (fingerprint = hash of the member checkpoints' sha256);
+- student / finetune: resume from their newest valid checkpoint; retrained when their labels changed;
+- eval: cached per (model fingerprint, dataset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import ray
+
+from orchestrator import actors
+from orchestrator.progress import ProgressBoard
+from orchestrator.rundir import RunDirectory
+from tasks import checkpoint as ckpt
+from tasks.config import Config, config_hash, load_config, to_dict
+from tasks.errors import ConfigError, DistillFlowError
+
+MODELS = ("teacher0", "ensemble", "student", "finetuned")
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """Preset ← --config ← --set overrides ← the dedicated flags (--data, --eval, --teachers, --address)."""
+    overrides = list(args.overrides)
+    if args.data:
+        overrides.append("train_data=" + json.dumps(args.data))
+    if args.eval:
+        overrides.append("eval_data=" + json.dumps(args.eval))
+    if args.teachers is not None:
+        overrides.append(f"teacher.count={args.teachers}")
+    if args.address:
+        overrides.append(f"ray.address={json.dumps(args.address)}")
+    if args.num_cpus is not None:
+        overrides.append(f"ray.num_cpus={args.num_cpus}")
+    return load_config(preset=args.preset, file=args.config, overrides=overrides)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry of ``run`` and of the single-stage commands."""
+    cfg = resolve_config(args)
+    run = RunDirectory.open(args.run_dir or os.path.join("runs", cfg.preset), cfg, force=args.force)
+    board = ProgressBoard(enabled=not args.no_progress)
+    started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
+    try:
+        if args.command == "run":
+            report = run_pipeline(cfg, run, board, allow_partial=args.allow_partial)
+            print(run.format_results(report))
+            print(f"report: {run.path('report.md')}")
+        elif args.command == "teachers":
+            print(json.dumps(stage_teachers(cfg, run, board), indent=2))
+        elif args.command == "label":
+            print(json.dumps(stage_labels(cfg, run, board, allow_partial=args.allow_partial), indent=2))
+        elif args.command == "student":
+            print(json.dumps(stage_student(cfg, run, board), indent=2))
+        elif args.command == "finetune":
+            if not cfg.finetune.enabled:
+                raise ConfigError("fine-tuning is off in this config; enable it with --set finetune.enabled=true "
+                                  "--set 'finetune.data=[\"sintel:ROOT\"]' (labelled data)")
+            print(json.dumps(stage_finetune(cfg, run, board), indent=2))
+    finally:
+        board.close()
+        if started:
+            ray.shutdown()
+    return 0
+
+
+def run_pipeline(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
+    """The whole graph; returns the report (also written to RUN/report.json and RUN/report.md)."""
+    t0 = time.perf_counter()
+    stages = {"teachers": stage_teachers(cfg, run, board)}
+    stages["labels"] = stage_labels(cfg, run, board, allow_partial=allow_partial)
+    stages["student"] = stage_student(cfg, run, board)
+    if cfg.finetune.enabled:
+        stages["finetune"] = stage_finetune(cfg, run, board)
+    results, stages["eval"] = stage_eval(cfg, run, board)
+    report = {"preset": cfg.preset, "wall_s": round(time.perf_counter() - t0, 2), "stages": stages,
+              "results": results, "config_hash": config_hash(cfg)}
+    report["recomputed"] = _recomputed(stages)
+    run.write_report(report)
+    return report
+
+
+def _recomputed(stages: dict) -> list[str]:
+    """Which stages did any work in this invocation (empty on a rerun of a finished run)."""
+    out = []
+    for name, info in stages.items():
+        if name == "teachers":
+            if any(t["status"] != "reused" for t in info.values()):
+                out.append(name)
+        elif name == "labels":
+            if info.get("computed", 0):
+                out.append(name)
+        elif name == "eval":
+            if info.get("computed", 0):
+                out.append(name)
+        elif info.get("status") not in ("reused", "skipped"):
+            out.append(name)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Stage 1: the teachers, N TeacherActors in parallel
+
+def _stage_status(out_dir: Path, expected_hash: str) -> str:
+    """'reused' (finished with this config), 'resume' (has checkpoints), or 'new'."""
+    from tasks.train import read_state
+
+    state = read_state(out_dir)
+    if state and state.get("finished") and state.get("config_hash") == expected_hash \
+            and ckpt.latest_valid_checkpoint(out_dir) is not None:
+        return "reused"
+    return "resume" if ckpt.list_checkpoints(out_dir) else "new"
+
+
+def _follow(board: ProgressBoard, running: dict, refs: dict) -> dict:
+    """Wait for the actors' ``train`` calls, feeding the progress bars; returns {name: result dict}."""
+    results = {}
+    pending = {ref: name for name, ref in refs.items()}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+        for name, actor in running.items():
+            if name in results:
+                continue
+            try:
+                p = ray.get(actor.progress.remote(), timeout=5)
+                for w in ray.get(actor.take_warnings.remote(), timeout=5):
+                    board.warn(f"{name}: {w}")
+            except (ray.exceptions.GetTimeoutError, ray.exceptions.RayActorError):
+                p = None  # restarting after a crash: it resumes from its checkpoint
+            if p:
+                board.update(name, p)
+        for ref in done:
+            name = pending.pop(ref)
+            results[name] = ray.get(ref)
+            board.finish(name)
+    return results
+
+
+def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
+    """Train the missing or unfinished teachers in parallel; finished ones are reused."""
+    expected = config_hash(cfg, section="teacher")
+    info, running, refs = {}, {}, {}
+    for i in range(cfg.teacher.count):
+        out = run.teacher_dir(i)
+        status = _stage_status(out, expected)
+        if status == "reused":
+            info[f"t{i}"] = {"status": "reused", "steps": cfg.teacher.steps}
+            continue
+        run.retire_if_stale(out, expected)
+        actor = actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
+                                            name=None).remote(to_dict(cfg), i, str(out))
+        running[f"t{i}"] = actor
+        refs[f"t{i}"] = actor.train.remote()
+        board.add(f"t{i}", total=cfg.teacher.steps, desc=f"teacher t{i}")
+        info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained"}
+    try:
+        for name, result in _follow(board, running, refs).items():
+            info[name].update(steps=result["step"], wall_s=round(result["wall_s"], 2),
+                              resumed_from=result["resumed_from"], last_loss=result["last_loss"],
+                              skipped_steps=result["skipped_steps"])
+    finally:
+        actors.kill(running.values())
+    return info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pseudo-labels: one Ray task per shard, bounded in flight
+
+def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> list[str]:
+    """The last ``members_per_teacher`` checkpoints of every finished teacher (all of them must be, unless
+    ``allow_partial``)."""
+    from tasks.train import read_state
+
+    expected = config_hash(cfg, section="teacher")
+    members, missing = [], []
+    for i in range(cfg.teacher.count):
+        out = run.teacher_dir(i)
+        state = read_state(out)
+        if not (state and state.get("finished") and state.get("config_hash") == expected):
+            step = state.get("step", 0) if state else 0
+            missing.append(f"t{i} (step {step}/{cfg.teacher.steps})")
+            continue
+        valid = [str(p) for _, p in ckpt.list_checkpoints(out) if ckpt.verify_checkpoint(p)]
+        members.extend(valid[-cfg.labels.members_per_teacher:])
+    if missing and not allow_partial:
+        raise ConfigError(f"teachers not finished in {run.root}: {', '.join(missing)}. Run `distillflow teachers` "
+                          f"(or `distillflow run`) to finish them, or pass --allow-partial to label with the "
+                          f"finished ones")
+    if not members:
+        raise ConfigError(f"no finished teacher in {run.root} to label with; run `distillflow teachers` first")
+    return members
+
+
+def stage_labels(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
+    """Pseudo-label the training data with the teacher ensemble (last checkpoints of every teacher)."""
+    members = ensemble_members(cfg, run, allow_partial=allow_partial)
+    return label_with(cfg, run, board, members=members, folder=run.path("labels"), desc="pseudo-labels")
+
+
+def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members: list[str], folder: Path,
+               desc: str) -> dict:
+    """Write the shards under ``folder`` that are missing, corrupt, or made by another ensemble; keep the rest."""
+    from tasks.labeling import plan_shards
+    from tasks.shards import validate_shard
+
+    t0 = time.perf_counter()
+    fingerprint = ckpt.checkpoint_fingerprint(members)
+    plan = plan_shards(cfg.train_data, shard_size=cfg.labels.shard_size)
+    manifest = run.read_manifest(folder)
+    metadata = {"distillflow.ensemble_fingerprint": fingerprint,
+                "distillflow.config_hash": config_hash(cfg, section="labels"),
+                "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
+                "distillflow.members": json.dumps([Path(m).parent.name + "/" + Path(m).name for m in members]),
+                "distillflow.format": "1"}
+    old = {s["name"]: s for s in manifest.get("shards", [])} if manifest.get("fingerprint") == fingerprint else {}
+    shards, todo = [], []
+    for k, items in enumerate(plan):
+        name = f"part-{k:05d}.parquet"
+        path = folder / name
+        prev = old.get(name)
+        if prev and prev.get("status") == "done" and prev.get("items") == items and path.is_file():
+            problems = validate_shard(str(path), expected_sha256=prev.get("sha256"),
+                                      expected_fingerprint=fingerprint)
+            if not problems:
+                shards.append(prev)
+                continue
+            board.warn(f"{desc}: shard {path} is invalid ({'; '.join(problems)}); recomputing it")
+        shards.append({"name": name, "items": items, "status": "pending"})
+        todo.append(k)
+    manifest = {"fingerprint": fingerprint, "members": json.loads(metadata["distillflow.members"]),
+                "alpha1": cfg.alpha1, "alpha2": cfg.alpha2, "shards": shards}
+    run.write_manifest(folder, manifest)
+    run.remove_stale_shards(folder, keep={s["name"] for s in shards})
+
+    board.add(desc, total=len(plan), desc=desc, initial=len(plan) - len(todo))
+    cfg_dict = to_dict(cfg)
+    in_flight: dict = {}
+    queue = list(todo)
+    try:
+        while queue or in_flight:
+            while queue and len(in_flight) < cfg.labels.max_in_flight:
+                k = queue.pop(0)
+                task = actors.label_shard_task.options(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
+                ref = task.remote(cfg_dict, members, shards[k]["items"], str(folder / shards[k]["name"]), metadata)
+                in_flight[ref] = k
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            for ref in done:
+                k = in_flight.pop(ref)
+                stats = ray.get(ref)
+                shards[k].update(status="done", sha256=stats["sha256"], rows=stats["rows"], bytes=stats["bytes"])
+                run.write_manifest(folder, manifest)
+                board.advance(desc)
+    finally:
+        for ref in in_flight:
+            ray.cancel(ref)
+    board.finish(desc)
+    return {"shards": len(plan), "computed": len(todo), "reused": len(plan) - len(todo), "members": len(members),
+            "fingerprint": fingerprint, "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Stage 2: the student actor
+
+def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, method: str, *call_args) -> dict:
+    actor = actors.StudentActor.options(num_cpus=cfg.student.num_cpus,
+                                        num_gpus=cfg.student.num_gpus).remote(to_dict(cfg))
+    board.add(name, total=total, desc=name)
+    try:
+        return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]
+    finally:
+        actors.kill([actor])
+
+
+def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
+    """Train (or resume) the student on the finished shards, starting from teacher t0's final weights."""
+    manifest = run.read_manifest(run.path("labels"))
+    if not manifest.get("shards") or any(s.get("status") != "done" for s in manifest["shards"]):
+        raise ConfigError(f"the pseudo-labels in {run.path('labels')} are incomplete; run `distillflow label` first")
+    expected = config_hash(cfg, section="student") + ":" + manifest["fingerprint"][:16]
+    out = run.stage_dir("student")
+    status = _stage_status(out, expected)
+    if status == "reused":
+        return {"status": "reused", "steps": cfg.student.steps}
+    run.retire_if_stale(out, expected)
+    init = run.final_checkpoint(run.teacher_dir(_init_teacher(cfg)))
+    shard_paths = [str(run.path("labels", s["name"])) for s in manifest["shards"]]
+    result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, str(out),
+                             expected)
+    return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
+            "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
+            "last_loss": result["last_loss"], "init_from": init}
+
+
+def _init_teacher(cfg: Config) -> int:
+    name = cfg.student.init_from
+    if not (name.startswith("teacher") and name[7:].isdigit() and int(name[7:]) < cfg.teacher.count):
+        raise ConfigError(f"student.init_from = {name!r}: expected teacher<i> with i < teacher.count "
+                          f"({cfg.teacher.count}), e.g. teacher0")
+    return int(name[7:])
+
+
+def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
+    """Supervised fine-tuning of the student on labelled data; with ``finetune.semi_supervised``, then
+    self-annotate the raw training data with the fine-tuned model and train on it mixed with the labelled pairs."""
+    init = run.final_checkpoint(run.stage_dir("student"))
+    info = {}
+    for name, enabled in (("finetune", True), ("semi", cfg.finetune.semi_supervised)):
+        if not enabled:
+            continue
+        out = run.stage_dir(name)
+        expected = config_hash(cfg, section="finetune") + ":" + ckpt.checkpoint_fingerprint([init])[:16]
+        status = _stage_status(out, expected)
+        self_annotated = None
+        if name == "semi":
+            labels = label_with(cfg, run, board, members=[init], folder=run.path("semi", "labels"),
+                                desc="self-annotation")
+            info["self_annotation"] = labels
+            manifest = run.read_manifest(run.path("semi", "labels"))
+            self_annotated = [str(run.path("semi", "labels", s["name"])) for s in manifest["shards"]]
+            expected += ":" + labels["fingerprint"][:16]
+            status = _stage_status(out, expected)
+        if status == "reused":
+            info[name] = {"status": "reused"}
+        else:
+            run.retire_if_stale(out, expected)
+            steps = cfg.finetune.steps if name == "finetune" else cfg.finetune.semi_steps
+            result = _train_in_actor(cfg, board, name, steps, "finetune", init, str(out), self_annotated, expected)
+            info[name] = {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
+                          "wall_s": round(result["wall_s"], 2), "last_loss": result["last_loss"]}
+        init = run.final_checkpoint(out)
+    info["status"] = "reused" if all(v.get("status") == "reused" for k, v in info.items()
+                                     if k in ("finetune", "semi")) else "trained"
+    return info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Evaluation of every model on every benchmark
+
+def stage_eval(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list, dict]:
+    """Evaluate teacher0, the ensemble, the student (and the fine-tuned model) on ``cfg.eval_data``."""
+    from orchestrator.evaluation import evaluate_models
+
+    return evaluate_models(cfg, run, board)

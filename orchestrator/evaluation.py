@@ -1,0 +1,116 @@
+"""Evaluation stage of the driver: teacher0, the ensemble, the student and the fine-tuned model on every benchmark,
+cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the flow pictures of the report."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+import numpy as np
+import torch
+
+from orchestrator.progress import ProgressBoard
+from orchestrator.rundir import RunDirectory
+from tasks import checkpoint as ckpt
+from tasks.config import Config
+from tasks.io_atomic import atomic_write_text
+
+
+def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
+    """{model name: checkpoint paths} for the models the run has (ensemble = all members)."""
+    from orchestrator.driver import ensemble_members
+
+    out: dict[str, list[str]] = {}
+    t0 = ckpt.latest_valid_checkpoint(run.teacher_dir(0))
+    if t0 is not None:
+        out["teacher0"] = [str(t0[1])]
+    try:
+        out["ensemble"] = ensemble_members(cfg, run, allow_partial=True)
+    except Exception:  # no finished teacher: nothing to evaluate as an ensemble
+        pass
+    for name, folder in (("student", "student"), ("finetuned", "finetune"), ("semi", "semi")):
+        found = ckpt.latest_valid_checkpoint(run.stage_dir(folder))
+        if found is not None:
+            out[name] = [str(found[1])]
+    return out
+
+
+def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
+    from tasks.infer import FlowPredictor
+    from tasks.pseudo_label import EnsemblePredictor
+
+    if name == "ensemble":
+        return EnsemblePredictor(paths, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+    return FlowPredictor(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-")[:60]
+
+
+def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
+    """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}."""
+    from tasks.datasets import open_dataset
+    from tasks.evaluate import evaluate
+    from tasks.train import choose_device
+
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, cfg.ray.num_cpus))
+    device = choose_device(cfg.device)
+    cache_path = run.path("eval", "cache.json")
+    cache = json.loads(cache_path.read_text(encoding="utf-8")) if cache_path.is_file() else {}
+    models = _models(cfg, run)
+    results, computed, reused = [], 0, 0
+    predictors: dict = {}
+    for spec in cfg.eval_data:
+        dataset = None
+        for name, paths in models.items():
+            key = f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
+            if key in cache:
+                reused += 1
+                result = cache[key]
+            else:
+                dataset = dataset or open_dataset(spec)
+                predictors.setdefault(name, _predictor(name, paths, cfg, device))
+                t0 = time.perf_counter()
+                result = evaluate(dataset, predictors[name], method=name)
+                result["wall_s"] = round(time.perf_counter() - t0, 2)
+                cache[key] = result
+                atomic_write_text(cache_path, json.dumps(cache))
+                computed += 1
+            results.append({"dataset": spec, "model": name, "mean": result["mean"],
+                            "sequences": result["sequences"]})
+        if dataset is not None or not run.path("vis", f"{_slug(spec)}.png").is_file():
+            dataset = dataset or open_dataset(spec)
+            for name, paths in models.items():
+                predictors.setdefault(name, _predictor(name, paths, cfg, device))
+            save_figure(run.path("vis", f"{_slug(spec)}.png"), dataset[0], predictors)
+    return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
+
+
+def save_figure(path, sample, predictors: dict) -> None:
+    """Input, GT, each model's flow and the ensemble's confidence, side by side (Middlebury colour wheel)."""
+    from tasks.flow_io import write_image
+    from tasks.flow_vis import flow_to_color, labelled_grid
+
+    max_flow = None
+    if sample.flow is not None:
+        valid = np.isfinite(sample.flow).all(axis=2) & (np.abs(sample.flow) < 1e9).all(axis=2)
+        if sample.valid is not None:
+            valid &= sample.valid
+        if valid.any():
+            max_flow = float(np.linalg.norm(sample.flow[valid], axis=1).max())
+    panels = [("frame 1", (sample.img1 * 255).astype(np.uint8))]
+    if sample.flow is not None:
+        panels.append(("ground truth", flow_to_color(sample.flow, max_flow=max_flow)))
+    confidence = None
+    for name, predict in predictors.items():
+        pred = predict(sample)
+        panels.append((name, flow_to_color(pred["flow"], max_flow=max_flow)))
+        if name == "ensemble":
+            confidence = (~pred["occ"]).astype(np.uint8) * 255
+    if confidence is not None:
+        panels.append(("confidence", np.repeat(confidence[..., None], 3, axis=2)))
+    grid = labelled_grid(panels, columns=min(4, len(panels)))
+    write_image(str(path), grid.astype(np.float32) / 255.0)

@@ -1,0 +1,58 @@
+"""The run's report: the metrics table (text and Markdown) with the flow pictures."""
+
+from __future__ import annotations
+
+import re
+
+COLUMNS = ("epe_all", "epe_noc", "epe_occ", "fl_all", "occ_f1")
+
+
+def _cell(value) -> str:
+    return "-" if value is None else f"{float(value):.3f}"
+
+
+def _rows(report: dict) -> list[list[str]]:
+    return [[r["dataset"], r["model"], *(_cell(r["mean"].get(c)) for c in COLUMNS)] for r in report["results"]]
+
+
+def results_table(report: dict) -> str:
+    """Aligned text table of the mean metrics of every (dataset, model), then what this invocation recomputed."""
+    header = ["dataset", "model", *COLUMNS]
+    rows = _rows(report)
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    line = lambda cells: "  ".join(c.ljust(w) if i < 2 else c.rjust(w)  # noqa: E731
+                                   for i, (c, w) in enumerate(zip(cells, widths)))
+    rule = "-" * len(line(header))
+    redone = ", ".join(report.get("recomputed", [])) or "nothing (all stages reused)"
+    return "\n".join([line(header), rule, *map(line, rows), rule,
+                      f"wall {report['wall_s']:.1f} s; recomputed: {redone}"])
+
+
+def render_markdown(report: dict) -> str:
+    """report.md: the table, the stage summary and the pictures in RUN/vis."""
+    header = ["dataset", "model", *COLUMNS]
+    out = [f"# DistillFlow run report (preset `{report['preset']}`)", "",
+           f"Wall time {report['wall_s']:.1f} s. Recomputed in this invocation: "
+           f"{', '.join(report.get('recomputed', [])) or 'nothing'}.", "",
+           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(r) + " |" for r in _rows(report)]
+    out += ["", "## Stages", ""]
+    for name, info in report["stages"].items():
+        out.append(f"- **{name}**: " + ", ".join(f"{k} {v}" for k, v in _flat(info).items()))
+    out += ["", "## Flow pictures", "",
+            "Frame 1, ground truth, each model's flow (Middlebury colour wheel, one scale per figure) and the "
+            "ensemble's confidence (white = confident).", ""]
+    for spec in dict.fromkeys(r["dataset"] for r in report["results"]):
+        slug = re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:60]
+        out.append(f"![{spec}](vis/{slug}.png)")
+    return "\n".join(out) + "\n"
+
+
+def _flat(info: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        elif k != "fingerprint":
+            out[f"{prefix}{k}"] = v
+    return out

@@ -1,0 +1,66 @@
+"""Pseudo-labelling of one shard (the body of a Ray task) and the shard plan, as plain single-process Python."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from typing import Sequence
+
+from tasks.config import from_dict
+from tasks.datasets import open_dataset
+from tasks.errors import DataError
+from tasks.pseudo_label import label_samples, load_members
+from tasks.train import choose_device
+
+
+def plan_shards(specs: Sequence[str], *, shard_size: int) -> list[list[list]]:
+    """Split the pairs of ``specs`` into shards of at most ``shard_size`` pairs of one image size.
+
+    Each item is ``[spec, index, sample_id]``; the plan is deterministic in the data, so a rerun finds the same
+    shards.
+    """
+    groups: dict[tuple[int, int], list[list]] = defaultdict(list)
+    order: list[tuple[int, int]] = []
+    for spec in specs:
+        ds = open_dataset(spec)
+        ids = ds.sample_ids()
+        for i, sid in enumerate(ids):
+            s = ds[i]
+            size = (s.height, s.width)
+            if size not in groups:
+                order.append(size)
+            groups[size].append([spec, i, sid])
+    plan = []
+    for size in order:
+        items = groups[size]
+        plan.extend(items[k:k + shard_size] for k in range(0, len(items), shard_size))
+    return plan
+
+
+def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence], out_path: str,
+                metadata: dict) -> dict:
+    """Load the ensemble once, label ``items`` and write one Parquet shard atomically; returns its stats."""
+    from tasks.shards import write_shard
+
+    t0 = time.perf_counter()
+    cfg = from_dict(cfg_dict)
+    device = choose_device(cfg.device)
+    ensemble = load_members(members, device=device)
+    t_load = time.perf_counter() - t0
+    datasets = {}
+    samples = []
+    for spec, index, sample_id in items:
+        if spec not in datasets:
+            datasets[spec] = open_dataset(spec)
+        s = datasets[spec][int(index)]
+        if s.sample_id != sample_id:
+            raise DataError(f"dataset {spec} changed since the shard plan was made: item {index} is now "
+                            f"{s.sample_id}, the plan says {sample_id}; rerun with --force to replan the labels")
+        samples.append(s)
+    t1 = time.perf_counter()
+    rows = label_samples(ensemble, samples, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+    t_label = time.perf_counter() - t1
+    info = write_shard(out_path, rows, metadata=metadata)
+    confident = sum(float(r["conf_fw"].mean()) for r in rows) / max(1, len(rows))
+    return dict(info, load_s=t_load, label_s=t_label, total_s=time.perf_counter() - t0,
+                confident_fw=confident, members=len(members))

@@ -1,0 +1,92 @@
+"""Model distillation: the ensemble's averaged flow, its fw-bw confidence and its spread, for a batch of pairs.
+
+DESIGN §1: take the last 5 checkpoints of each teacher; the pseudo flow is the average of all member predictions
+(forward and backward, at full image resolution), and the confidence map is the fw-bw check of the averaged flows.
+The spread is the root-mean-square endpoint distance of the members around that average.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from tasks.infer import load_flow_model, to_tensor
+from tasks.occlusion import fb_occlusion
+from tasks.sample import FlowSample
+from tasks.train import predict_pair
+
+
+def load_members(paths: Sequence[str | Path], *, device: torch.device) -> list[tuple[torch.nn.Module, dict]]:
+    """Load every ensemble member once (each checkpoint's sha256 checked, weights only)."""
+    return [load_flow_model(p, device=device) for p in paths]
+
+
+@torch.no_grad()
+def ensemble_predict(members: Sequence[tuple[torch.nn.Module, dict]], img1: torch.Tensor, img2: torch.Tensor, *,
+                     alpha1: float = 0.01, alpha2: float = 0.5) -> dict[str, torch.Tensor]:
+    """Average fw/bw flow of the members, confidence 1 − O from the fw-bw check of the averages, and spread.
+
+    A member prediction with NaN/Inf is left out of the average at those pixels; a pixel where no member gave a
+    finite value gets flow 0 and confidence 0 (it is never trusted as a label).
+    """
+    if not members:
+        raise ValueError("ensemble_predict needs at least one member checkpoint")
+    fws, bws = [], []
+    for model, extra in members:
+        fw, bw = predict_pair(model, img1, img2, input_norm=extra.get("input_norm", "unit"), both=True)
+        fws.append(fw[0].float())
+        bws.append(bw[0].float())
+    out: dict[str, torch.Tensor] = {}
+    finite = {}
+    for key, preds in (("fw", fws), ("bw", bws)):
+        stack = torch.stack(preds)                                   # M×B×2×H×W
+        ok = torch.isfinite(stack).all(dim=2, keepdim=True)          # M×B×1×H×W
+        count = ok.sum(dim=0)                                        # B×1×H×W
+        clean = torch.where(ok, stack, torch.zeros_like(stack))
+        mean = clean.sum(dim=0) / count.clamp_min(1)                 # w̄ = (1/M) Σ_m w_m
+        sq = ((clean - mean[None]) ** 2).sum(dim=2, keepdim=True) * ok
+        out[f"flow_{key}"] = mean
+        out[f"spread_{key}"] = (sq.sum(dim=0) / count.clamp_min(1)).sqrt()[:, 0]
+        finite[key] = count > 0
+    occ_fw, occ_bw = fb_occlusion(out["flow_fw"], out["flow_bw"], alpha1=alpha1, alpha2=alpha2)
+    out["conf_fw"] = ((1 - occ_fw) * finite["fw"])[:, 0]                 # M = 1 − O, and 0 where undefined
+    out["conf_bw"] = ((1 - occ_bw) * finite["bw"])[:, 0]
+    return out
+
+
+def label_samples(members: Sequence[tuple[torch.nn.Module, dict]], samples: Iterable[FlowSample], *,
+                  device: torch.device, alpha1: float = 0.01, alpha2: float = 0.5) -> list[dict]:
+    """One shard row per sample: ids, size, images and the ensemble's flow, confidence and spread (NumPy)."""
+    rows = []
+    for s in samples:
+        pred = ensemble_predict(members, to_tensor(s.img1, device), to_tensor(s.img2, device),
+                                alpha1=alpha1, alpha2=alpha2)
+        as_hw2 = lambda t: t[0].permute(1, 2, 0).cpu().numpy().astype(np.float32)  # noqa: E731
+        rows.append({
+            "sample_id": s.sample_id, "source": s.source, "height": s.height, "width": s.width,
+            "img1": s.img1, "img2": s.img2,
+            "flow_fw": as_hw2(pred["flow_fw"]), "flow_bw": as_hw2(pred["flow_bw"]),
+            "conf_fw": (pred["conf_fw"][0].cpu().numpy() > 0.5).astype(np.uint8),
+            "conf_bw": (pred["conf_bw"][0].cpu().numpy() > 0.5).astype(np.uint8),
+            "spread_fw": pred["spread_fw"][0].cpu().numpy().astype(np.float32),
+            "spread_bw": pred["spread_bw"][0].cpu().numpy().astype(np.float32),
+        })
+    return rows
+
+
+class EnsemblePredictor:
+    """Evaluation of the teacher ensemble itself: {"flow": averaged flow, "occ": its fw-bw occlusion}."""
+
+    def __init__(self, paths: Sequence[str | Path], *, device: torch.device, alpha1: float = 0.01,
+                 alpha2: float = 0.5):
+        self.members = load_members(paths, device=device)
+        self.device, self.alpha1, self.alpha2 = device, alpha1, alpha2
+
+    def __call__(self, sample: FlowSample) -> dict[str, np.ndarray]:
+        pred = ensemble_predict(self.members, to_tensor(sample.img1, self.device), to_tensor(sample.img2, self.device),
+                                alpha1=self.alpha1, alpha2=self.alpha2)
+        return {"flow": pred["flow_fw"][0].permute(1, 2, 0).cpu().numpy(),
+                "occ": pred["conf_fw"][0].cpu().numpy() < 0.5}

@@ -1,0 +1,317 @@
+"""The paper's stages as objectives for :func:`tasks.train.train`, and one function per stage to run it.
+
+- teacher (stage 1): L1 = Lpho + 0.1·Lsmo with fw-bw occlusion masks, after a warm-up on all pixels;
+- student (stage 2): variant 2, L2_2 = Ldis + 0.1·Lsmo on precomputed pseudo-labels seen through the challenging
+  transformations; variant 1, L2_1 = Lpho + Locc + 0.1·Lsmo;
+- fine-tuning: Lsup on standardised inputs; semi-supervised: GT pairs (repeated n2/n1 times) mixed with
+  self-annotated pairs.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from tasks import losses
+from tasks.batching import ConcatPairs, collate, item_rng, sample_indices
+from tasks.config import Config, StageConfig, TransformConfig, config_hash
+from tasks.datasets import open_dataset
+from tasks.errors import DataError
+from tasks.occlusion import fb_occlusion
+from tasks.train import (Progress, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
+                         resize_to_at_least, seed_everything, train)
+from tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
+                              SuperpixelNoise, standard_augmentations)
+
+
+def open_training_data(specs: Sequence[str]) -> ConcatPairs:
+    """All pairs of the given dataset SPECs, as one list."""
+    return ConcatPairs([open_dataset(s) for s in specs])
+
+
+def teacher_seed(cfg: Config, index: int) -> int:
+    """Each teacher its own seed."""
+    return cfg.seed * 1000 + index
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Stage 1: teacher
+
+class TeacherObjective:
+    """Unsupervised stage 1 on unlabelled pairs with the ordinary augmentations."""
+
+    name = "teacher"
+    input_norm = "unit"
+
+    def __init__(self, cfg: Config, data: ConcatPairs, *, seed: int):
+        self.cfg, self.data, self.seed = cfg, data, seed
+        t = cfg.teacher
+        self.crop = tuple(t.crop)
+        self.augment = standard_augmentations(self.crop)
+        self.warmup_steps = int(round(t.warmup_fraction * t.steps))
+
+    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+        idx = sample_indices(step, batch_size=self.cfg.teacher.batch_size, n=len(self.data), seed=self.seed)
+        items = []
+        for slot, i in enumerate(idx):
+            s = self.data[i]
+            d = resize_to_at_least({"img1": s.img1, "img2": s.img2}, self.crop)
+            d = self.augment(d, item_rng(seed=self.seed, step=step, slot=slot))
+            items.append({"img1": d["img1"], "img2": d["img2"]})
+        return collate(items)
+
+    def loss(self, model, batch, step):
+        t = self.cfg.teacher
+        fw, bw = predict_pair(model, batch["img1"], batch["img2"])
+        # Warm-up: photometric loss on all pixels first, to avoid the trivial "everything occluded" solution.
+        use_occ = t.occlusion and step >= self.warmup_steps
+        total, terms = losses.multiscale_teacher_loss(
+            batch["img1"], batch["img2"], fw, bw, weights=t.level_weights, photometric=t.photometric,
+            smooth_weight=t.smooth_weight, use_occlusion=use_occ, alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2)
+        return total, _scalars(terms)
+
+
+def _scalars(terms: dict) -> dict:
+    return {k: float(v) for k, v in terms.items() if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
+
+
+def train_teacher(cfg: Config, index: int, out_dir: str | Path, *,
+                  on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
+                  warn: Callable[[str], None] | None = None) -> TrainResult:
+    """Train (or resume) teacher ``index`` into ``out_dir``."""
+    seed = teacher_seed(cfg, index)
+    seed_everything(seed)
+    model = build_stage_model(cfg)
+    data = open_training_data(cfg.train_data)
+    objective = TeacherObjective(cfg, data, seed=seed)
+    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": config_hash(cfg, section="teacher"),
+             "teacher": index, "seed": seed}
+    return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
+                 extra=extra, on_progress=on_progress, stop_after=stop_after, warn=warn)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Stage 2: student, reading the pseudo-label shards
+
+class ShardStream:
+    """The rows of a list of shards in a seeded, shard-blocked shuffle: each epoch permutes the shards and the rows
+    inside each shard, so a reader holds one or two shards in memory at a time (bounded memory)."""
+
+    def __init__(self, shard_paths: Sequence[str | Path], *, seed: int, cache: int = 2):
+        import pyarrow.parquet as pq
+
+        if not shard_paths:
+            raise DataError("no pseudo-label shards to train the student on; run `distillflow label` first")
+        self.paths = [str(p) for p in shard_paths]
+        self.counts = [pq.ParquetFile(p).metadata.num_rows for p in self.paths]
+        self.n = int(sum(self.counts))
+        if self.n == 0:
+            raise DataError(f"the pseudo-label shards {self.paths} hold no rows; relabel with `distillflow label`")
+        self.seed = seed
+        self._cache: OrderedDict[int, list[dict]] = OrderedDict()
+        self._cache_size = cache
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _epoch_plan(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng([self.seed, epoch, 15485863])
+        order = rng.permutation(len(self.paths))
+        starts = np.cumsum([0] + [self.counts[i] for i in order])
+        return order, starts
+
+    def _rows(self, shard: int) -> list[dict]:
+        from tasks.shards import read_shard, shard_rows
+
+        if shard in self._cache:
+            self._cache.move_to_end(shard)
+            return self._cache[shard]
+        rows = list(shard_rows(read_shard(self.paths[shard])))
+        self._cache[shard] = rows
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return rows
+
+    def row(self, k: int) -> dict:
+        """Row ``k`` of the endless stream (sample k of the run)."""
+        epoch, pos = divmod(k, self.n)
+        order, starts = self._epoch_plan(epoch)
+        j = int(np.searchsorted(starts, pos, side="right") - 1)
+        shard = int(order[j])
+        within = np.random.default_rng([self.seed, epoch, shard, 32452843]).permutation(self.counts[shard])
+        return self._rows(shard)[int(within[pos - starts[j]])]
+
+
+def student_transforms(crop: tuple[int, int], tc: TransformConfig) -> Compose:
+    """The challenging transformations of the config: affine → downscale → crop → colour → superpixel noise."""
+    steps = []
+    if tc.affine_prob > 0:
+        steps.append(RandomApply(RandomAffine(scale=(1 - tc.max_scale, 1 + tc.max_scale),
+                                              rotation=tc.max_rotation_deg, translation=tc.max_translation),
+                                 p=tc.affine_prob))
+    if tc.downscale_prob > 0:
+        steps.append(RandomApply(RandomDownscale(scale=(tc.min_downscale, 1.0), min_size=crop), p=tc.downscale_prob))
+    steps.append(RandomCrop(crop))
+    if tc.color_prob > 0:
+        steps.append(RandomApply(ColorJitter(), p=tc.color_prob))
+    if tc.superpixel_prob > 0:
+        steps.append(RandomApply(SuperpixelNoise(n_segments=tc.superpixel_segments), p=tc.superpixel_prob))
+    return Compose(steps)
+
+
+class StudentObjective:
+    """Stage 2 on the shards: variant 2 (confidence view) or variant 1 (occlusion view)."""
+
+    name = "student"
+    input_norm = "unit"
+
+    def __init__(self, cfg: Config, stream: ShardStream, *, seed: int):
+        self.cfg, self.stream, self.seed = cfg, stream, seed
+        s = cfg.student
+        self.crop = tuple(s.crop)
+        self.transform = student_transforms(self.crop, s.transforms)
+
+    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+        b = self.cfg.student.batch_size
+        items = []
+        for slot in range(b):
+            row = self.stream.row(step * b + slot)
+            d = {k: row[k] for k in ("img1", "img2", "flow_fw", "flow_bw")}
+            d["conf_fw"] = row["conf_fw"].astype(np.float32)
+            d["conf_bw"] = row["conf_bw"].astype(np.float32)
+            d = resize_to_at_least(d, self.crop)
+            d = self.transform(d, item_rng(seed=self.seed, step=step, slot=slot))
+            items.append({k: d[k] for k in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw")})
+        return collate(items)
+
+    def loss(self, model, batch, step):
+        s = self.cfg.student
+        img1, img2 = batch["img1"], batch["img2"]
+        fw, bw = predict_pair(model, img1, img2)
+        smooth = losses.smoothness_loss(fw[0], img1) + losses.smoothness_loss(bw[0], img2)
+        if s.variant == 2:
+            # L2_2 = Ldis + 0.1·Lsmo, Ldis = Σψ(wᵀ − w̃)·Mᵀ/ΣMᵀ, both directions
+            dis = (losses.distillation_loss(fw[0], batch["flow_fw"], batch["conf_fw"])
+                   + losses.distillation_loss(bw[0], batch["flow_bw"], batch["conf_bw"]))
+            # the same at the coarser pyramid levels the network predicts (weights as the teacher's)
+            for level, weight in enumerate(self.cfg.teacher.level_weights[1:], start=1):
+                if level >= len(fw):
+                    break
+                size = tuple(fw[level].shape[-2:])
+                conf_fw = F.interpolate(batch["conf_fw"], size=size, mode="area")
+                conf_bw = F.interpolate(batch["conf_bw"], size=size, mode="area")
+                dis = dis + weight * (
+                    losses.distillation_loss(fw[level], downsample_flow(batch["flow_fw"], size), conf_fw)
+                    + losses.distillation_loss(bw[level], downsample_flow(batch["flow_bw"], size), conf_bw))
+            total = dis + s.smooth_weight * smooth
+            return total, {"dis": float(dis.detach()), "smooth": float(smooth.detach())}
+        # Variant 1: L2_1 = Lpho + Locc + 0.1·Lsmo; Locc over O' = clip(Õ − Oᵀ, 0, 1)
+        pho_total, terms = losses.teacher_loss(img1, img2, fw[0], bw[0], photometric=s.photometric,
+                                               smooth_weight=0.0, use_occlusion=True,
+                                               alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2)
+        occ_fw, occ_bw = fb_occlusion(fw[0].detach(), bw[0].detach(), alpha1=self.cfg.alpha1,
+                                      alpha2=self.cfg.alpha2)
+        occ_loss = (losses.occlusion_distillation_loss(fw[0], batch["flow_fw"], occ_fw, 1 - batch["conf_fw"])
+                    + losses.occlusion_distillation_loss(bw[0], batch["flow_bw"], occ_bw, 1 - batch["conf_bw"]))
+        total = pho_total + occ_loss + s.smooth_weight * smooth
+        return total, {"pho": float(pho_total.detach()), "occ": float(occ_loss.detach()),
+                       "smooth": float(smooth.detach())}
+
+
+def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoint: str | Path | None,
+                  out_dir: str | Path, *, stage_hash: str | None = None, on_progress: Callable[[Progress], None] | None = None,
+                  stop_after: int | None = None, warn: Callable[[str], None] | None = None) -> TrainResult:
+    """Train (or resume) the student from the shards, starting from a teacher checkpoint's weights."""
+    from tasks.checkpoint import load_model_weights
+
+    seed = cfg.seed * 1000 + 500
+    seed_everything(seed)
+    model = build_stage_model(cfg)
+    init_state = load_model_weights(init_checkpoint)[0] if init_checkpoint else None
+    objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed), seed=seed)
+    extra = {"arch": cfg.model.arch, "width": cfg.model.width,
+             "config_hash": stage_hash or config_hash(cfg, section="student"),
+             "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
+    return train(objective, model, cfg.student, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Supervised fine-tuning and semi-supervised distillation
+
+class SupervisedObjective:
+    """Lsup = Σψ(w_gt − w)·V/ΣV on standardised inputs; optional self-annotated rows weighted by their confidence.
+
+    The labelled pairs are repeated ``repeat`` times in the mix (n2/n1 of the paper) when self-annotated rows are
+    given, so both sources carry similar weight.
+    """
+
+    name = "finetune"
+    input_norm = "standardize"
+
+    def __init__(self, stage: StageConfig, labelled: ConcatPairs, *, seed: int,
+                 self_annotated: ShardStream | None = None):
+        self.stage, self.labelled, self.seed, self.extra = stage, labelled, seed, self_annotated
+        self.crop = tuple(stage.crop)
+        self.augment = standard_augmentations(self.crop)
+        n1 = len(labelled)
+        n2 = len(self_annotated) if self_annotated is not None else 0
+        self.repeat = max(1, round(n2 / n1)) if n2 else 1
+        self.n = n1 * self.repeat + n2
+
+    def _item(self, index: int, rng: np.random.Generator) -> dict:
+        n_gt = len(self.labelled) * self.repeat
+        if index < n_gt:
+            s = self.labelled[index % len(self.labelled)]
+            if s.flow is None:
+                raise DataError(f"sample {s.sample_id} of the fine-tuning data has no ground-truth flow; "
+                                f"fine-tuning needs labelled data (middlebury:, sintel:, kitti2015:, chairs:, ...)")
+            valid = s.valid if s.valid is not None else np.isfinite(s.flow).all(axis=2)
+            d = {"img1": s.img1, "img2": s.img2, "flow_fw": np.nan_to_num(s.flow), "valid": valid.astype(np.float32)}
+        else:
+            row = self.extra.row(index - n_gt)
+            d = {"img1": row["img1"], "img2": row["img2"], "flow_fw": row["flow_fw"],
+                 "valid": row["conf_fw"].astype(np.float32)}
+        d = resize_to_at_least(d, self.crop)
+        d = self.augment(d, rng)
+        return {k: d[k] for k in ("img1", "img2", "flow_fw", "valid")}
+
+    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+        idx = sample_indices(step, batch_size=self.stage.batch_size, n=self.n, seed=self.seed)
+        return collate([self._item(i, item_rng(seed=self.seed, step=step, slot=j)) for j, i in enumerate(idx)])
+
+    def loss(self, model, batch, step):
+        fw, _ = predict_pair(model, batch["img1"], batch["img2"], input_norm=self.input_norm, both=False)
+        sup = losses.supervised_loss(fw[0], batch["flow_fw"], batch["valid"])
+        return sup, {"sup": float(sup.detach())}
+
+
+def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path, *,
+                   self_annotated: Sequence[str | Path] | None = None, stage_hash: str | None = None,
+                   on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
+                   warn: Callable[[str], None] | None = None) -> TrainResult:
+    """Supervised fine-tuning on ``cfg.finetune.data`` (plus self-annotated shards for the semi-supervised stage)."""
+    from tasks.checkpoint import load_model_weights
+
+    seed = cfg.seed * 1000 + (700 if self_annotated else 600)
+    seed_everything(seed)
+    model = build_stage_model(cfg)
+    init_state = load_model_weights(init_checkpoint)[0]
+    stream = ShardStream(self_annotated, seed=seed) if self_annotated else None
+    objective = SupervisedObjective(cfg.finetune, open_training_data(cfg.finetune.data), seed=seed,
+                                    self_annotated=stream)
+    stage = cfg.finetune
+    if self_annotated:
+        import dataclasses
+
+        stage = dataclasses.replace(stage, steps=cfg.finetune.semi_steps)
+        objective.name = "semi"
+    extra = {"arch": cfg.model.arch, "width": cfg.model.width,
+             "config_hash": stage_hash or config_hash(cfg, section="finetune"), "seed": seed}
+    return train(objective, model, stage, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)

@@ -1,0 +1,294 @@
+"""One training loop for every stage of the paper: teacher, student (variant 1 / 2), supervised fine-tuning.
+
+A stage is an :class:`Objective` — how to build the batch of a step and what loss it gives — run by :func:`train`,
+which owns the optimiser, schedule, NaN/Inf guard, checkpoints and resume. The data position is the step
+(see :mod:`tasks.batching`), so resuming from any checkpoint continues bitwise as if never stopped (CPU, same seed and
+thread count).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models import build_model
+from tasks import checkpoint as ckpt
+from tasks.batching import Prefetcher, collate
+from tasks.config import Config, OptimConfig, StageConfig
+from tasks.errors import CheckpointError, NumericalError
+from tasks.io_atomic import atomic_write_text
+
+#: how images enter the network: unsupervised stages use [0, 1]; supervised fine-tuning standardises per channel
+INPUT_NORMS = ("unit", "standardize")
+
+
+def choose_device(name: str = "auto") -> torch.device:
+    """'auto' → CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        from tasks.errors import ConfigError
+
+        raise ConfigError("device = 'cuda' but no CUDA device is visible; use device=auto or device=cpu")
+    return torch.device(name)
+
+
+def normalize_images(x: torch.Tensor, mode: str) -> torch.Tensor:
+    """'unit': unchanged [0, 1]; 'standardize': each image and channel to zero mean, unit variance."""
+    if mode == "unit":
+        return x
+    if mode == "standardize":
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        std = x.std(dim=(2, 3), keepdim=True).clamp_min(1e-3)
+        return (x - mean) / std
+    raise ValueError(f"unknown input normalisation {mode!r}; expected one of {INPUT_NORMS}")
+
+
+def predict_pair(model: torch.nn.Module, img1: torch.Tensor, img2: torch.Tensor, *, input_norm: str = "unit",
+                 both: bool = True) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+    """Forward flows of (I1, I2) and, with ``both``, backward flows of (I2, I1) in one batched network run."""
+    a, b = normalize_images(img1, input_norm), normalize_images(img2, input_norm)
+    if not both:
+        return model(a, b), None
+    flows = model(torch.cat([a, b]), torch.cat([b, a]))
+    n = img1.shape[0]
+    return [f[:n] for f in flows], [f[n:] for f in flows]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Optimiser and the 'disrupted' schedule
+
+def make_optimizer(model: torch.nn.Module, optim: OptimConfig) -> torch.optim.Optimizer:
+    """Adam, lr 1e-4 by default (paper)."""
+    return torch.optim.Adam(model.parameters(), lr=optim.lr, weight_decay=optim.weight_decay)
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, optim: OptimConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """'constant', or 'disrupted': inside each cycle the lr decays exponentially to ``cycle_decay``×, then restarts."""
+    if optim.schedule == "constant":
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    cycle, decay = optim.cycle_steps, optim.cycle_decay
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: decay ** ((step % cycle) / cycle))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Objectives
+
+class Objective(Protocol):
+    """What a stage trains on and for."""
+
+    name: str
+    input_norm: str
+
+    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+        """The batch of ``step`` (deterministic in the step)."""
+
+    def loss(self, model: torch.nn.Module, batch: dict[str, torch.Tensor], step: int) -> tuple[torch.Tensor, dict]:
+        """Scalar loss and a dict of float terms for the log."""
+
+
+@dataclass
+class Progress:
+    """One progress report of a running stage."""
+
+    stage: str
+    step: int
+    steps: int
+    loss: float
+    eta_s: float
+    terms: dict = field(default_factory=dict)
+    done: bool = False
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    stage: str
+    step: int
+    steps: int
+    finished: bool
+    resumed_from: int | None
+    checkpoints: list[str]
+    last_loss: float | None
+    wall_s: float
+    data_wait_s: float
+    skipped_steps: int
+
+
+def _params_finite(model: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+
+def _write_state(out_dir: Path, state: dict) -> None:
+    atomic_write_text(out_dir / "state.json", json.dumps(state, indent=2, sort_keys=True))
+
+
+def read_state(out_dir: str | Path) -> dict | None:
+    """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent."""
+    path = Path(out_dir) / "state.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, out_dir: str | Path, seed: int,
+          device: torch.device, extra: dict, init_state: dict | None = None,
+          on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
+          warn: Callable[[str], None] | None = None) -> TrainResult:
+    """Train ``model`` for ``stage.steps`` steps, checkpointing every ``stage.ckpt_every`` steps into ``out_dir``.
+
+    Resumes from the newest valid checkpoint in ``out_dir`` (a corrupt one is skipped with a warning); otherwise
+    starts from ``init_state`` (a model state dict, e.g. a teacher's weights for the student) or the seeded random
+    init. ``stop_after`` ends early after that many steps of this call (tests of resume). ``extra`` (JSON-able) is
+    stored in every checkpoint: arch, width, config hash, input normalisation.
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.to(device)
+    optimizer = make_optimizer(model, stage.optim)
+    scheduler = make_scheduler(optimizer, stage.optim)
+    extra = dict(extra, stage=objective.name, input_norm=objective.input_norm)
+
+    found = ckpt.latest_valid_checkpoint(out_dir, warn=warn)
+    resumed_from = None
+    if found is not None:
+        step0, path, state = found
+        saved_hash = state.get("extra", {}).get("config_hash")
+        if saved_hash is not None and extra.get("config_hash") is not None and saved_hash != extra["config_hash"]:
+            raise CheckpointError(
+                f"checkpoint {path} was written with config hash {saved_hash}, this run has "
+                f"{extra['config_hash']}; use the config of that run, another run directory, or --force")
+        ckpt.apply_checkpoint(state, model=model, optimizer=optimizer, scheduler=scheduler, restore_rng=True)
+        start, resumed_from = int(step0), int(step0)
+    else:
+        if init_state is not None:
+            model.load_state_dict(init_state)
+        start = 0
+    checkpoints = [str(p) for _, p in ckpt.list_checkpoints(out_dir)]
+    total = stage.steps
+    stop = total if stop_after is None else min(total, start + stop_after)
+    _write_state(out_dir, {"step": start, "steps": total, "finished": start >= total,
+                           "config_hash": extra.get("config_hash"), "stage": objective.name})
+    if start >= total:
+        return TrainResult(objective.name, start, total, True, resumed_from, checkpoints, None,
+                           time.perf_counter() - t_start, 0.0, 0)
+
+    model.train()
+    bad_in_row = skipped = 0
+    last_loss: float | None = None
+    ema: float | None = None
+    t_loop = time.perf_counter()
+    prefetch = Prefetcher(objective.make_batch, start, stop, depth=2)
+    try:
+        for step, batch in prefetch:
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            loss, terms = objective.loss(model, batch, step)
+            optimizer.zero_grad(set_to_none=True)
+            ok = bool(torch.isfinite(loss))
+            if ok:
+                loss.backward()
+                max_norm = stage.optim.grad_clip if stage.optim.grad_clip > 0 else math.inf
+                norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+                ok = bool(torch.isfinite(norm))
+            if not ok:
+                # NaN/Inf guard: the step is not applied; the model and its checkpoints stay as they were.
+                skipped += 1
+                bad_in_row += 1
+                optimizer.zero_grad(set_to_none=True)
+                if warn:
+                    warn(f"{objective.name}: non-finite loss or gradient at step {step}; step skipped "
+                         f"({bad_in_row}/{stage.optim.max_bad_steps})")
+                if bad_in_row >= stage.optim.max_bad_steps:
+                    raise NumericalError(
+                        f"{objective.name}: {bad_in_row} consecutive steps gave NaN/Inf (last at step {step}); "
+                        f"training stopped, the last good checkpoint in {out_dir} is untouched. Lower the learning "
+                        f"rate (optim.lr), enable gradient clipping (optim.grad_clip) or check the input data.")
+            else:
+                bad_in_row = 0
+                optimizer.step()
+            scheduler.step()
+            done_steps = step + 1
+            if ok:
+                last_loss = float(loss.detach())
+                ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss
+            if done_steps % stage.ckpt_every == 0 or done_steps == total:
+                if not _params_finite(model):
+                    raise NumericalError(f"{objective.name}: the weights became non-finite by step {done_steps}; "
+                                         f"not saved, the last good checkpoint in {out_dir} is kept")
+                path = ckpt.save_checkpoint(out_dir, done_steps, model=model, optimizer=optimizer,
+                                            scheduler=scheduler, extra=dict(extra, step=done_steps), keep=stage.keep)
+                checkpoints = [str(p) for _, p in ckpt.list_checkpoints(out_dir)]
+                _write_state(out_dir, {"step": done_steps, "steps": total, "finished": done_steps >= total,
+                                       "config_hash": extra.get("config_hash"), "stage": objective.name,
+                                       "loss": ema, "checkpoint": Path(path).name})
+            if on_progress and (done_steps % stage.log_every == 0 or done_steps == stop):
+                rate = (time.perf_counter() - t_loop) / max(1, done_steps - start)
+                on_progress(Progress(objective.name, done_steps, total, ema if ema is not None else math.nan,
+                                     rate * (total - done_steps),
+                                     {k: float(v) for k, v in terms.items()}, done_steps >= total))
+    finally:
+        prefetch.close()
+    return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
+                       time.perf_counter() - t_start, prefetch.wait_s, skipped)
+
+
+def build_stage_model(cfg: Config) -> torch.nn.Module:
+    """The network of the config, seeded by ``cfg.seed`` for a reproducible init."""
+    return build_model(cfg.model.arch, width=cfg.model.width)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and python RNGs."""
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def resize_to_at_least(d: dict, crop: tuple[int, int]) -> dict:
+    """Upscale a sample dict whose images are smaller than ``crop`` (flows scaled, masks nearest)."""
+    import cv2
+
+    h, w = d["img1"].shape[:2]
+    s = max(crop[0] / h, crop[1] / w)
+    if s <= 1:
+        return d
+    nh, nw = math.ceil(h * s), math.ceil(w * s)
+    sy, sx = nh / h, nw / w
+    out = {}
+    for key, value in d.items():
+        if value is None:
+            out[key] = None
+            continue
+        a = np.asarray(value)
+        if a.ndim == 3 and a.shape[2] == 2 and key.startswith("flow"):
+            r = cv2.resize(a.astype(np.float32), (nw, nh), interpolation=cv2.INTER_LINEAR)
+            out[key] = (r * np.array([sx, sy], np.float32)).astype(np.float32)
+        elif a.ndim == 3:
+            out[key] = cv2.resize(a.astype(np.float32), (nw, nh), interpolation=cv2.INTER_LINEAR)
+        else:
+            r = cv2.resize(a.astype(np.float32), (nw, nh), interpolation=cv2.INTER_NEAREST)
+            out[key] = r.astype(a.dtype)
+    return out
+
+
+def downsample_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Area-downsample a flow to ``size`` with vectors rescaled to the new pixel units."""
+    h, w = flow.shape[-2:]
+    out = F.interpolate(flow, size=size, mode="area")
+    scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
+    return out * scale
