@@ -27,7 +27,7 @@ from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
-from tasks.errors import ConfigError, DistillFlowError
+from tasks.errors import ConfigError, DataError, DistillFlowError
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
 
@@ -51,6 +51,7 @@ def resolve_config(args: argparse.Namespace) -> Config:
 def main(args: argparse.Namespace) -> int:
     """Entry of ``run`` and of the single-stage commands."""
     cfg = resolve_config(args)
+    check_inputs(cfg, args.command)  # a bad dataset fails here, before the run directory or Ray exist
     run = RunDirectory.open(args.run_dir or os.path.join("runs", cfg.preset), cfg, force=args.force)
     board = ProgressBoard(enabled=not args.no_progress)
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
@@ -77,12 +78,26 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_inputs(cfg: Config, command: str) -> None:
+    """Open every dataset the command will read and check its pairs from the file headers (frames exist, decode,
+    have one size per pair; GT flow files well-formed), so a user error is reported before anything is written."""
+    from tasks.datasets import check_dataset
+
+    specs = list(cfg.train_data)
+    if command == "run":
+        specs += cfg.eval_data
+    if cfg.finetune.enabled and command in ("run", "finetune"):
+        specs += cfg.finetune.data
+    for spec in dict.fromkeys(specs):
+        check_dataset(spec)
+
+
 def run_pipeline(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
     """The whole graph; returns the report (also written to RUN/report.json and RUN/report.md)."""
     t0 = time.perf_counter()
     stages = {"teachers": stage_teachers(cfg, run, board)}
     stages["labels"] = stage_labels(cfg, run, board, allow_partial=allow_partial)
-    stages["student"] = stage_student(cfg, run, board)
+    stages["student"] = stage_student(cfg, run, board, allow_partial=allow_partial)
     if cfg.finetune.enabled:
         stages["finetune"] = stage_finetune(cfg, run, board)
     results, stages["eval"] = stage_eval(cfg, run, board)
@@ -114,14 +129,19 @@ def _recomputed(stages: dict) -> list[str]:
 # ---------------------------------------------------------------------------------------------------------------
 # Stage 1: the teachers, N TeacherActors in parallel
 
-def _stage_status(out_dir: Path, expected_hash: str) -> str:
-    """'reused' (finished with this config), 'resume' (has checkpoints), or 'new'."""
+def _stage_status(out_dir: Path, expected_hash: str, *, warn=None) -> str:
+    """'reused' (finished with this config and its final checkpoint intact), 'resume' (has checkpoints), or 'new'.
+
+    A finished stage whose final checkpoint fails its sha256 check is not reused with an older one: it resumes from
+    its newest valid checkpoint and recomputes the lost steps (``warn`` reports the skipped file).
+    """
     from tasks.train import read_state
 
     state = read_state(out_dir)
-    if state and state.get("finished") and state.get("config_hash") == expected_hash \
-            and ckpt.latest_valid_checkpoint(out_dir) is not None:
-        return "reused"
+    if state and state.get("finished") and state.get("config_hash") == expected_hash:
+        found = ckpt.latest_valid_checkpoint(out_dir, warn=warn)
+        if found is not None and found[0] >= int(state.get("steps", 0)):
+            return "reused"
     return "resume" if ckpt.list_checkpoints(out_dir) else "new"
 
 
@@ -155,11 +175,11 @@ def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
     info, running, refs = {}, {}, {}
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)
-        status = _stage_status(out, expected)
+        run.retire_if_stale(out, expected)
+        status = _stage_status(out, expected, warn=lambda m, i=i: board.warn(f"t{i}: {m}"))
         if status == "reused":
             info[f"t{i}"] = {"status": "reused", "steps": cfg.teacher.steps}
             continue
-        run.retire_if_stale(out, expected)
         actor = actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
                                             name=None).remote(to_dict(cfg), i, str(out))
         running[f"t{i}"] = actor
@@ -284,21 +304,51 @@ def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, me
         actors.kill([actor])
 
 
-def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
-    """Train (or resume) the student on the finished shards, starting from teacher t0's final weights."""
+def _invalid_shards(run: RunDirectory, manifest: dict) -> list[str]:
+    """One line per shard of a label manifest that is missing or fails its sha256 / schema / fingerprint check."""
+    from tasks.shards import validate_shard
+
+    bad = []
+    for s in manifest.get("shards", []):
+        path = run.path("labels", s["name"])
+        problems = validate_shard(str(path), expected_sha256=s.get("sha256"),
+                                  expected_fingerprint=manifest.get("fingerprint"))
+        if problems:
+            bad.append(f"{path} ({'; '.join(problems)})")
+    return bad
+
+
+def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
+    """Train (or resume) the student on the finished shards, starting from teacher t0's final weights.
+
+    Every shard is revalidated first (the sha256 the manifest recorded, the schema, the ensemble fingerprint): an
+    invalid one is relabelled, with a warning, before the student starts, and the actor checks each shard's sha256
+    again as it reads it, so the student never trains on a tampered or damaged shard.
+    """
     manifest = run.read_manifest(run.path("labels"))
     if not manifest.get("shards") or any(s.get("status") != "done" for s in manifest["shards"]):
         raise ConfigError(f"the pseudo-labels in {run.path('labels')} are incomplete; run `distillflow label` first")
     expected = config_hash(cfg, section="student") + ":" + manifest["fingerprint"][:16]
     out = run.stage_dir("student")
-    status = _stage_status(out, expected)
+    run.retire_if_stale(out, expected)
+    status = _stage_status(out, expected, warn=lambda m: board.warn(f"student: {m}"))
     if status == "reused":
         return {"status": "reused", "steps": cfg.student.steps}
-    run.retire_if_stale(out, expected)
+    bad = _invalid_shards(run, manifest)
+    if bad:
+        for line in bad:
+            board.warn(f"student: shard {line} failed its check before training; relabelling it")
+        stage_labels(cfg, run, board, allow_partial=allow_partial)  # recomputes exactly the invalid shards
+        manifest = run.read_manifest(run.path("labels"))
+        bad = _invalid_shards(run, manifest)
+        if bad:
+            raise DataError(f"pseudo-label shards still fail their check after relabelling: {'; '.join(bad)}; "
+                            f"check the disk, delete {run.path('labels')} and rerun `distillflow run`")
     init = run.final_checkpoint(run.teacher_dir(_init_teacher(cfg)))
     shard_paths = [str(run.path("labels", s["name"])) for s in manifest["shards"]]
+    shard_sha256 = [s["sha256"] for s in manifest["shards"]]
     result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, str(out),
-                             expected)
+                             expected, None, shard_sha256)
     return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
@@ -322,7 +372,6 @@ def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
             continue
         out = run.stage_dir(name)
         expected = config_hash(cfg, section="finetune") + ":" + ckpt.checkpoint_fingerprint([init])[:16]
-        status = _stage_status(out, expected)
         self_annotated = None
         if name == "semi":
             labels = label_with(cfg, run, board, members=[init], folder=run.path("semi", "labels"),
@@ -331,11 +380,11 @@ def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
             manifest = run.read_manifest(run.path("semi", "labels"))
             self_annotated = [str(run.path("semi", "labels", s["name"])) for s in manifest["shards"]]
             expected += ":" + labels["fingerprint"][:16]
-            status = _stage_status(out, expected)
+        run.retire_if_stale(out, expected)
+        status = _stage_status(out, expected, warn=lambda m, name=name: board.warn(f"{name}: {m}"))
         if status == "reused":
             info[name] = {"status": "reused"}
         else:
-            run.retire_if_stale(out, expected)
             steps = cfg.finetune.steps if name == "finetune" else cfg.finetune.semi_steps
             result = _train_in_actor(cfg, board, name, steps, "finetune", init, str(out), self_annotated, expected)
             info[name] = {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import hashlib
 import json
 import typing
@@ -18,6 +19,7 @@ from tasks.errors import ConfigError
 PHOTOMETRIC = ("census", "ssim", "brightness")
 SCHEDULES = ("constant", "disrupted")
 DEVICES = ("auto", "cpu", "cuda")
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 @dataclass
@@ -238,6 +240,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     elif tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            return float(value)  # YAML 1.1 reads '1e-4' (no dot) as a string
     elif tp is str:
         if isinstance(value, str):
             return value

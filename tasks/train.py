@@ -132,6 +132,16 @@ def _write_state(out_dir: Path, state: dict) -> None:
     atomic_write_text(out_dir / "state.json", json.dumps(state, indent=2, sort_keys=True))
 
 
+def _remove_temp_files(out_dir: Path) -> None:
+    """Delete the temp files of atomic writes a killed process left in a stage folder (one trainer owns a folder;
+    readers never look at temp names, so this only frees the space)."""
+    from tasks.io_atomic import is_temp_name
+
+    for entry in out_dir.iterdir():
+        if is_temp_name(entry.name) and entry.is_file():
+            entry.unlink(missing_ok=True)
+
+
 def read_state(out_dir: str | Path) -> dict | None:
     """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent."""
     path = Path(out_dir) / "state.json"
@@ -157,6 +167,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    _remove_temp_files(out_dir)
     model.to(device)
     optimizer = make_optimizer(model, stage.optim)
     scheduler = make_scheduler(optimizer, stage.optim)
@@ -224,7 +235,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
             if ok:
                 last_loss = float(loss.detach())
                 ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss
-            if done_steps % stage.ckpt_every == 0 or done_steps == total:
+            # no checkpoint right after a skipped step (the last good one stays the newest), except the final one
+            if (ok and done_steps % stage.ckpt_every == 0) or done_steps == total:
                 if not _params_finite(model):
                     raise NumericalError(f"{objective.name}: the weights became non-finite by step {done_steps}; "
                                          f"not saved, the last good checkpoint in {out_dir} is kept")

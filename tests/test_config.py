@@ -76,3 +76,14 @@ def test_dump_yaml_reloads(tmp_path):
     path = tmp_path / "resolved.yaml"
     path.write_text(dump_yaml(cfg))
     assert load_config(file=path) == cfg
+
+
+def test_exponent_without_dot_is_a_float(tmp_path):
+    # YAML 1.1 reads 1e-4 as a string; users write learning rates that way
+    cfg = load_config(preset="tiny", overrides=["teacher.optim.lr=1e-3"])
+    assert cfg.teacher.optim.lr == pytest.approx(1e-3)
+    path = tmp_path / "c.yaml"
+    path.write_text("student:\n  optim:\n    lr: 2e-4\n")
+    assert load_config(file=path).student.optim.lr == pytest.approx(2e-4)
+    with pytest.raises(ConfigError, match="expected float"):
+        load_config(preset="tiny", overrides=["teacher.optim.lr=fast"])

@@ -1,0 +1,199 @@
+"""The Ray pipeline end to end on the tiny preset: artifacts, resume rules, shards read with plain pyarrow, the
+cluster launcher file and a real `ray job submit`."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from orchestrator.cli import main as cli
+from tasks import checkpoint as ckpt
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.ray
+
+
+def _run(run_dir: Path, *extra: str) -> int:
+    return cli(["run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *extra])
+
+
+def _report(run_dir: Path) -> dict:
+    return json.loads((run_dir / "report.json").read_text())
+
+
+def _snapshot(run_dir: Path) -> dict[str, float]:
+    """mtime of every checkpoint and shard (a rerun that recomputes nothing leaves them all alone)."""
+    return {str(p.relative_to(run_dir)): p.stat().st_mtime_ns
+            for p in run_dir.rglob("*") if p.suffix in (".pt", ".parquet")}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(ray_session, tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
+    assert _run(run_dir) == 0
+    return run_dir
+
+
+def test_tiny_run_leaves_every_artifact(tiny_run):
+    for t in ("t0", "t1"):
+        steps = [s for s, _ in ckpt.list_checkpoints(tiny_run / "teachers" / t)]
+        assert len(steps) == 5 and steps[-1] == 30
+    shards = sorted((tiny_run / "labels").glob("part-*.parquet"))
+    assert len(shards) >= 4
+    manifest = json.loads((tiny_run / "labels" / "manifest.json").read_text())
+    assert all(s["status"] == "done" for s in manifest["shards"]) and len(manifest["members"]) == 10
+    assert ckpt.list_checkpoints(tiny_run / "student")
+    report = _report(tiny_run)
+    models = {r["model"] for r in report["results"]}
+    assert {"teacher0", "ensemble", "student"} <= models
+    for r in report["results"]:
+        assert r["mean"]["epe_all"] > 0 and r["mean"]["epe_occ"] is not None
+    assert (tiny_run / "report.md").read_text().count("| synthetic") == len(report["results"])
+    assert list((tiny_run / "vis").glob("*.png"))
+    assert not [p for p in tiny_run.rglob(".tmp-*")]
+
+
+def test_rerun_recomputes_nothing(tiny_run):
+    before = _snapshot(tiny_run)
+    assert _run(tiny_run) == 0
+    report = _report(tiny_run)
+    assert report["recomputed"] == []
+    assert report["stages"]["labels"]["computed"] == 0 and report["stages"]["eval"]["computed"] == 0
+    assert _snapshot(tiny_run) == before
+
+
+def test_shard_reads_with_plain_pyarrow(tiny_run):
+    manifest = json.loads((tiny_run / "labels" / "manifest.json").read_text())
+    ids = []
+    for entry in manifest["shards"]:
+        table = pq.read_table(tiny_run / "labels" / entry["name"])          # no project code involved
+        meta = table.schema.metadata
+        assert meta[b"distillflow.ensemble_fingerprint"].decode() == manifest["fingerprint"]
+        flow = table.column("flow_fw").combine_chunks().to_numpy_ndarray()
+        conf = table.column("conf_fw").combine_chunks().to_numpy_ndarray()
+        h, w = table.column("height")[0].as_py(), table.column("width")[0].as_py()
+        assert flow.shape == (table.num_rows, h, w, 2) and flow.dtype == np.float32
+        assert conf.shape == (table.num_rows, h, w) and set(np.unique(conf)) <= {0, 1}
+        assert np.isfinite(flow).all()
+        ids += table.column("sample_id").to_pylist()
+    assert len(ids) == len(set(ids)) == 16                                  # every pair exactly once
+
+
+def test_more_teachers_trains_only_the_new_one(tiny_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    old = _snapshot(run_dir)
+    assert _run(run_dir, "--teachers", "3") == 0
+    report = _report(run_dir)
+    teachers = report["stages"]["teachers"]
+    assert teachers["t0"]["status"] == teachers["t1"]["status"] == "reused"
+    assert teachers["t2"]["status"] == "trained"
+    assert report["stages"]["labels"]["members"] == 15 and report["stages"]["labels"]["computed"] >= 4
+    new = _snapshot(run_dir)
+    for name, mtime in old.items():
+        if name.startswith("teachers/"):
+            assert new[name] == mtime, f"{name} was rewritten"
+    assert any(k.startswith("student.stale-") for k in os.listdir(run_dir)), "old student kept aside"
+
+
+def test_another_config_is_refused_unless_forced(tiny_run, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    before = _snapshot(run_dir)
+    assert _run(run_dir, "--set", "student.steps=25") == 2
+    err = capsys.readouterr().err
+    assert "made with another config" in err and "--force" in err
+    assert _snapshot(run_dir) == before
+    assert _run(run_dir, "--set", "student.steps=25", "--force") == 0
+    report = _report(run_dir)
+    assert report["stages"]["teachers"]["t0"]["status"] == "reused"
+    assert report["stages"]["labels"]["computed"] == 0
+    assert report["stages"]["student"]["status"] == "trained" and report["stages"]["student"]["steps"] == 25
+
+
+def test_allow_partial_labels_with_the_finished_teachers(ray_session, tmp_path, capsys):
+    from tasks.config import load_config
+    from tasks.stages import train_teacher
+
+    run_dir = tmp_path / "run"
+    assert cli(["teachers", "--preset", "tiny", "--run-dir", str(run_dir), "--teachers", "1", "--no-progress"]) == 0
+    cfg = load_config(preset="tiny")
+    train_teacher(cfg, 1, run_dir / "teachers" / "t1", stop_after=10)         # t1 stopped mid-way
+    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "t1 (step 10/30)" in err and "--allow-partial" in err
+    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--allow-partial", "--no-progress"]) == 0
+    manifest = json.loads((run_dir / "labels" / "manifest.json").read_text())
+    assert len(manifest["members"]) == 5 and all(m.startswith("t0/") for m in manifest["members"])
+
+
+def test_cluster_yaml_passes_rays_own_validation():
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    config = yaml.safe_load((REPO / "cluster.yaml").read_text())
+    validate_config(prepare_config(config))
+    kinds = config["available_node_types"]
+    assert any(k["resources"].get("GPU", 0) >= 1 for k in kinds.values())
+    assert any("pip install" in c for c in config["setup_commands"])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_job_submission_runs_the_tiny_preset(tmp_path):
+    """`ray start --head` on 127.0.0.1, then `ray job submit -- distillflow run --preset tiny`."""
+    bin_dir = Path(sys.executable).parent
+    port, dash = _free_port(), _free_port()
+    # Ray 2.60 heads use token authentication; the CLI clients need RAY_AUTH_MODE=token to send the token
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="token")
+    env.pop("RAY_ADDRESS", None)
+    temp = Path("/tmp") / f"rayjob{os.getpid()}"
+    head = subprocess.Popen(
+        [str(bin_dir / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+         "--num-cpus=2", "--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
+         f"--temp-dir={temp}", "--disable-usage-stats"],
+        env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run_dir = tmp_path / "job-run"
+    try:
+        address = f"http://127.0.0.1:{dash}"
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            probe = subprocess.run([str(bin_dir / "ray"), "job", "list", "--address", address], env=env,
+                                   capture_output=True, text=True)
+            if probe.returncode == 0:
+                break
+            time.sleep(1)
+        else:
+            pytest.fail("the local Ray head did not start its job server within 60 s")
+        submit = [str(bin_dir / "ray"), "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+                  str(bin_dir / "distillflow"), "run", "--preset", "tiny", "--run-dir", str(run_dir),
+                  "--no-progress"]
+        for _ in range(30):  # the head's job agent comes up a little after its HTTP server
+            done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=300)
+            if "No available agent" not in done.stderr + done.stdout:
+                break
+            time.sleep(2)
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+        assert "succeeded" in (done.stdout + done.stderr).lower()
+        report = _report(run_dir)
+        assert {"ensemble", "student"} <= {r["model"] for r in report["results"]}
+    finally:
+        os.killpg(head.pid, signal.SIGKILL)
+        head.wait(timeout=30)
+        shutil.rmtree(temp, ignore_errors=True)

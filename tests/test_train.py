@@ -1,0 +1,194 @@
+"""The training engine: exact resume, corrupt checkpoints, the NaN guard, pseudo-label averaging, infer and eval."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models import build_model
+from orchestrator.cli import main as cli
+from tasks import checkpoint as ckpt
+from tasks.config import load_config
+from tasks.errors import NumericalError
+from tasks.flow_io import read_flo, read_image
+from tasks.metrics import occlusion_f1
+from tasks.pseudo_label import ensemble_predict
+from tasks.stages import TeacherObjective, open_training_data, train_teacher
+from tasks.synthetic import SyntheticScenes
+from tasks.train import build_stage_model, choose_device, seed_everything, train
+
+TINY = ["train_data=[\"synthetic?split=train&n=6&size=64x96\"]", "teacher.steps=8", "teacher.ckpt_every=2",
+        "teacher.log_every=2", "teacher.batch_size=2"]
+
+
+def tiny_cfg(*extra: str):
+    return load_config(preset="tiny", overrides=[*TINY, *extra])
+
+
+def weights(path) -> dict[str, torch.Tensor]:
+    return ckpt.load_model_weights(path)[0]
+
+
+def assert_same_weights(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"parameter {k} differs"
+
+
+def test_resume_from_a_mid_run_checkpoint_is_bitwise_equal(tmp_path):
+    cfg = tiny_cfg()
+    full = train_teacher(cfg, 0, tmp_path / "full")
+    part = train_teacher(cfg, 0, tmp_path / "split", stop_after=3)       # stops at step 3, last checkpoint at 2
+    assert not part.finished and part.step == 3
+    rest = train_teacher(cfg, 0, tmp_path / "split")
+    assert rest.resumed_from == 2 and rest.finished
+    assert Path(full.checkpoints[-1]).name == Path(rest.checkpoints[-1]).name == "ckpt-00000008.pt"
+    assert_same_weights(weights(full.checkpoints[-1]), weights(rest.checkpoints[-1]))
+    # the optimiser state resumes too: the full state dicts are equal, not only the weights
+    sa, sb = ckpt.load_checkpoint(full.checkpoints[-1]), ckpt.load_checkpoint(rest.checkpoints[-1])
+    for k, v in sa["optimizer"]["state"].items():
+        for name in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(v[name], sb["optimizer"]["state"][k][name])
+
+
+def test_corrupt_newest_checkpoint_is_refused_and_the_previous_one_used(tmp_path):
+    cfg = tiny_cfg()
+    full = train_teacher(cfg, 0, tmp_path / "full")
+    train_teacher(cfg, 0, tmp_path / "run", stop_after=5)                # checkpoints 2 and 4
+    newest = ckpt.list_checkpoints(tmp_path / "run")[-1][1]
+    data = bytearray(Path(newest).read_bytes())
+    data[len(data) // 2] ^= 0xFF                                         # one flipped byte: sha256 mismatch
+    Path(newest).write_bytes(bytes(data))
+    seen = []
+    result = train_teacher(cfg, 0, tmp_path / "run", warn=seen.append)
+    assert result.resumed_from == 2
+    assert any("ckpt-00000004.pt" in w for w in seen), seen
+    assert_same_weights(weights(full.checkpoints[-1]), weights(result.checkpoints[-1]))
+
+
+class _PoisonedObjective:
+    """The teacher objective, but the loss is NaN from ``bad_from`` on."""
+
+    def __init__(self, inner, bad_from):
+        self.inner, self.bad_from = inner, bad_from
+        self.name, self.input_norm = inner.name, inner.input_norm
+
+    def make_batch(self, step):
+        return self.inner.make_batch(step)
+
+    def loss(self, model, batch, step):
+        loss, terms = self.inner.loss(model, batch, step)
+        return (loss * float("nan") if step >= self.bad_from else loss), terms
+
+
+def test_nan_loss_is_not_applied_and_leaves_the_last_good_checkpoint(tmp_path):
+    cfg = tiny_cfg("teacher.optim.max_bad_steps=3")
+    seed_everything(1)
+    model = build_stage_model(cfg)
+    objective = _PoisonedObjective(TeacherObjective(cfg, open_training_data(cfg.train_data), seed=1), bad_from=4)
+    out = tmp_path / "t"
+    seen = []
+    with pytest.raises(NumericalError, match="3 consecutive steps gave NaN/Inf"):
+        train(objective, model, cfg.teacher, out_dir=out, seed=1, device=torch.device("cpu"),
+              extra={"arch": cfg.model.arch, "width": cfg.model.width}, warn=seen.append)
+    assert len(seen) == 3 and "step skipped" in seen[0]
+    steps = [s for s, _ in ckpt.list_checkpoints(out)]
+    assert steps == [2, 4]
+    state = ckpt.load_checkpoint(ckpt.list_checkpoints(out)[-1][1])
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+    # the weights in memory were never stepped with the NaN gradient
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert_same_weights(state["model"], {k: v for k, v in model.state_dict().items()})
+
+
+class _Oracle(torch.nn.Module):
+    """A 'network' that returns the GT flows of one synthetic pair (forward for (I1, I2), backward for (I2, I1))."""
+
+    def __init__(self, fw: torch.Tensor, bw: torch.Tensor, img1: torch.Tensor):
+        super().__init__()
+        self.fw, self.bw, self.img1 = fw, bw, img1
+
+    def forward(self, a, b):
+        out = [self.fw if torch.equal(x[None], self.img1) else self.bw for x in a]
+        return [torch.cat(out)]
+
+
+def _t(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None].float()
+
+
+def test_average_of_identical_checkpoints_equals_one_prediction():
+    torch.manual_seed(0)
+    model = build_model("irr_pwc", width=0.25).eval()
+    s = SyntheticScenes(n=1, size=(64, 96), seed=5, split="test")[0]
+    a, b = _t(s.img1), _t(s.img2)
+    one = ensemble_predict([(model, {})], a, b)
+    five = ensemble_predict([(model, {})] * 5, a, b)
+    for key in ("flow_fw", "flow_bw", "conf_fw", "conf_bw"):
+        torch.testing.assert_close(one[key], five[key], rtol=0, atol=1e-6)
+    assert float(five["spread_fw"].max()) < 1e-5
+
+
+def test_confidence_of_gt_consistent_flows_matches_gt_occlusion():
+    scores = []
+    for s in SyntheticScenes(n=4, size=(96, 128), seed=2, split="test"):
+        oracle = _Oracle(_t(s.flow), _t(s.flow_bw), _t(s.img1))
+        pred = ensemble_predict([(oracle, {}), (oracle, {})], _t(s.img1), _t(s.img2))
+        unconfident = pred["conf_fw"][0].numpy() < 0.5
+        scores.append(occlusion_f1(unconfident, s.occ))
+        torch.testing.assert_close(pred["flow_fw"], _t(s.flow))
+    assert np.mean(scores) >= 0.85, scores
+
+
+def _random_checkpoint(folder: Path) -> str:
+    torch.manual_seed(0)
+    model = build_model("irr_pwc", width=0.25)
+    opt = torch.optim.Adam(model.parameters())
+    return str(ckpt.save_checkpoint(folder, 1, model=model, optimizer=opt,
+                                    extra={"arch": "irr_pwc", "width": 0.25, "input_norm": "unit"}))
+
+
+def test_infer_on_grove2_writes_full_size_flow_and_pictures(real_data, tmp_path):
+    seq = real_data / "middlebury" / "other-data-gray" / "Grove2"
+    ckpt_path = _random_checkpoint(tmp_path / "ck")
+    out, vis, conf = tmp_path / "grove2.flo", tmp_path / "grove2.png", tmp_path / "conf.png"
+    rc = cli(["infer", "--checkpoint", ckpt_path, str(seq / "frame10.png"), str(seq / "frame11.png"),
+              "-o", str(out), "--vis", str(vis), "--confidence", str(conf)])
+    assert rc == 0
+    flow = read_flo(out)
+    assert flow.shape == (480, 640, 2)
+    assert read_image(vis).shape == (480, 640, 3)
+    assert read_image(conf).shape == (480, 640, 3)
+
+
+@pytest.mark.parametrize("spec, n", [("middlebury:{root}/middlebury", 4), ("sintel:{root}/sintel?pass=clean", 2),
+                                     ("kitti2012:{root}/kitti2012", 2)])
+def test_eval_checkpoint_on_official_layouts(real_data, tmp_path, capsys, spec, n):
+    ckpt_path = _random_checkpoint(tmp_path / "ck")
+    rc = cli(["eval", "--checkpoint", ckpt_path, "--dataset", spec.format(root=real_data), "--json"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result["sequences"]) == n
+    for row in result["sequences"]:
+        assert row["epe_all"] is not None and np.isfinite(row["epe_all"])
+        assert row["occ_f1"] is not None or spec.startswith("kitti") or spec.startswith("middlebury")
+    assert result["mean"]["epe_all"] > 0
+
+
+def test_device_is_chosen_at_run_time():
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert choose_device("auto").type == expected
+    assert choose_device("cpu").type == "cpu"
+
+
+def test_teacher_learns_flow_well_below_zero_flow(tmp_path):
+    from tasks.datasets import open_dataset
+    from tasks.evaluate import evaluate
+    from tasks.infer import FlowPredictor
+
+    pytest.skip("calibrated once the demo settings are tuned")
