@@ -1,12 +1,14 @@
 """IRR-PWC: PWC-Net with one flow decoder and one context network shared by every pyramid level (Hur & Roth 2019).
 
-Per level l = 6 .. 2 (1/64 .. 1/4 resolution), with w the flow so far (zero at level 6):
-    w     = 2 · up2(w_{l+1})                               (bilinear, vectors doubled: pixels of level l)
-    cv    = lrelu(cost_volume(f1_l, warp(f2_l, w)))        (±4 px, 81 channels)
-    x     = [cv, conv1x1_l(f1_l), w]                       (1×1 conv brings f1_l to the common width, 32)
-    feat, dw = decoder(x);          w = w + dw             (shared DenseNet-style decoder)
-    w     = w + context([feat, w])                         (shared dilated context network)
-The level-2 flow is upsampled 4× to the input resolution.
+Per level l = 6 .. 2 (1/64 .. 1/4 resolution, stride s_l = 2^l), with u the flow so far (zero at level 6) in
+*normalised* units, u = full-resolution pixels × FLOW_SCALE, so the shared decoder sees the same magnitudes at
+every level (IRR's ``div_flow``):
+    u     = up2(u_{l+1})                                   (bilinear, no rescaling: units do not change)
+    cv    = lrelu(cost_volume(f1_l, warp(f2_l, u / (FLOW_SCALE·s_l))))   (±4 px, 81 channels)
+    x     = [cv, conv1x1_l(f1_l), u]                       (1×1 conv brings f1_l to the common width, 32)
+    feat, du = decoder(x);          u = u + du             (shared DenseNet-style decoder)
+    u     = u + context([feat, u])                         (shared dilated context network)
+The level-2 flow (u / (FLOW_SCALE·4) pixels of that level) is upsampled 4× to the input resolution.
 
 Parameter count (width 1): 3.34 M (3,335,434). The published 6.36 M of IRR-PWC also counts its occlusion
 decoder, occlusion context network, and the bilateral flow/occlusion refinement and occlusion upsampling layers.
@@ -26,7 +28,10 @@ from .correlation import cost_volume, num_displacements
 from .pyramid import PYRAMID_CHANNELS, FeaturePyramid
 from .warp import warp
 
-__all__ = ["IRRPWC"]
+__all__ = ["IRRPWC", "FLOW_SCALE"]
+
+#: flow inside the shared decoder, per full-resolution pixel (IRR-PWC's div_flow = 0.05)
+FLOW_SCALE = 0.05
 
 
 class IRRPWC(FlowNet):
@@ -56,19 +61,20 @@ class IRRPWC(FlowNet):
         """Flows at levels 2..6 on padded inputs (finest first), each in pixels of its level."""
         b = img1.shape[0]
         feats = self.pyramid(torch.cat([img1, img2], dim=0))
-        flow = None
+        u = None  # the shared decoder's flow: full-resolution pixels × FLOW_SCALE, the same units at every level
         preds = []
         for level in range(5, 0, -1):  # pyramid index 5 = level 6 (1/64) ... 1 = level 2 (1/4)
             f1, f2 = feats[level][:b], feats[level][b:]
-            if flow is None:
-                flow = f1.new_zeros(b, 2, *f1.shape[-2:])
+            stride = 2 ** (level + 1)
+            if u is None:
+                u = f1.new_zeros(b, 2, *f1.shape[-2:])
                 f2w = f2
             else:
-                flow = upsample_flow(flow, 2)
-                f2w, _ = warp(f2, flow)
+                u = F.interpolate(u, size=f1.shape[-2:], mode="bilinear", align_corners=False)
+                f2w, _ = warp(f2, u / (FLOW_SCALE * stride))
             cv = F.leaky_relu(cost_volume(f1, f2w, max_displacement=self.max_displacement), LEAKY_SLOPE)
-            feat, delta = self.decoder(torch.cat([cv, self.reduce[level - 1](f1), flow], dim=1))
-            flow = flow + delta
-            flow = flow + self.context(torch.cat([feat, flow], dim=1))
-            preds.append(flow)
+            feat, delta = self.decoder(torch.cat([cv, self.reduce[level - 1](f1), u], dim=1))
+            u = u + delta
+            u = u + self.context(torch.cat([feat, u], dim=1))
+            preds.append(u / (FLOW_SCALE * stride))
         return preds[::-1]
