@@ -71,6 +71,9 @@ class TeacherConfig(StageConfig):
     occlusion: bool = True
     #: fraction of the steps trained with the photometric loss on all pixels (paper: 200k of 800k)
     warmup_fraction: float = 0.25
+    #: a sample whose fw-bw check marks more than this share occluded gets no mask that step (collapse guard;
+    #: 1.0 disables it)
+    max_occluded: float = 0.5
     #: weights of the pyramid levels, finest first (flows[0] is full resolution)
     level_weights: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25])
 
@@ -163,21 +166,21 @@ def _preset_tiny() -> dict:
                     "optim": {"lr": 3e-4}},
         "labels": {"shard_size": 4},
         "student": {"steps": 20, "batch_size": 2, "crop": [64, 96], "ckpt_every": 5, "log_every": 5,
-                    "optim": {"lr": 3e-4}},
+                    "num_cpus": 2.0, "optim": {"lr": 3e-4}},
     }
 
 
 def _preset_demo() -> dict:
     """At most 15 minutes on 2 CPU cores; shows the paper's effect on the synthetic held-out split."""
     return {
-        "train_data": ["synthetic?split=train&n=160&size=96x128"],
-        "eval_data": ["synthetic?split=test&n=40&size=96x128"],
+        "train_data": ["synthetic?split=train&n=200&size=64x96"],
+        "eval_data": ["synthetic?split=test&n=40&size=64x96"],
         "model": {"width": 0.5},
-        "teacher": {"steps": 600, "batch_size": 4, "crop": [96, 128], "ckpt_every": 50, "log_every": 10,
-                    "optim": {"lr": 3e-4}},
-        "labels": {"shard_size": 16},
-        "student": {"steps": 600, "batch_size": 4, "crop": [80, 112], "ckpt_every": 50, "log_every": 10,
-                    "optim": {"lr": 2e-4}},
+        "teacher": {"steps": 1000, "batch_size": 4, "crop": [64, 96], "ckpt_every": 50, "log_every": 10,
+                    "warmup_fraction": 0.4, "optim": {"lr": 5e-4}},
+        "labels": {"shard_size": 25},
+        "student": {"steps": 1000, "batch_size": 4, "crop": [56, 80], "ckpt_every": 50, "log_every": 10,
+                    "num_cpus": 2.0, "optim": {"lr": 5e-4}},
     }
 
 
@@ -306,6 +309,7 @@ def validate(cfg: Config) -> Config:
     _check(t.count >= 1, "teacher.count", t.count, "at least 1")
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
     _check(0 <= t.warmup_fraction < 1, "teacher.warmup_fraction", t.warmup_fraction, "0 <= fraction < 1")
+    _check(0 < t.max_occluded <= 1, "teacher.max_occluded", t.max_occluded, "a share in (0, 1]; 1 = no guard")
     _check(len(t.level_weights) >= 1 and all(w >= 0 for w in t.level_weights), "teacher.level_weights",
            t.level_weights, "a non-empty list of weights >= 0")
     _check(t.keep >= 1, "teacher.keep", t.keep, "at least 1")

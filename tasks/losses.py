@@ -264,10 +264,30 @@ def supervised_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | 
 # stage-1 teacher objective
 
 
+#: default bound on a sample's occluded share before its occlusion mask is distrusted (see guard_collapse)
+MAX_OCCLUDED = 0.5
+
+
+def guard_collapse(occ: torch.Tensor, max_occluded: float | None) -> torch.Tensor:
+    """Guard against the trivial "everything occluded" solution: a sample whose fw-bw check calls more than
+    ``max_occluded`` of its pixels occluded gets no occlusion mask (all pixels count) for this step.
+
+    With Lpho = Σψ·(1 − O)/Σ(1 − O), a network whose forward and backward flows disagree everywhere makes O = 1
+    and the photometric loss vanish; once there, only the smoothness term is left and it stays there. The paper
+    avoids it with a long warm-up (200k of 800k iterations); on short CPU schedules the flows are not yet
+    consistent when the masks switch on, so the mask of such a sample is dropped instead. None disables the guard.
+    """
+    if max_occluded is None:
+        return occ
+    share = occ.flatten(1).mean(dim=1).view(-1, 1, 1, 1)
+    return torch.where(share > max_occluded, torch.zeros_like(occ), occ)
+
+
 def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, flow_bw: torch.Tensor, *,
                  photometric: str = "census", smooth_weight: float = SMOOTH_WEIGHT, use_occlusion: bool = True,
                  alpha1: float = ALPHA1, alpha2: float = ALPHA2, beta: float = SMOOTH_BETA,
-                 occ: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:
+                 occ: tuple[torch.Tensor, torch.Tensor] | None = None,
+                 max_occluded: float | None = MAX_OCCLUDED) -> tuple[torch.Tensor, dict]:
     """Stage-1 loss L1 = Lpho + 0.1·Lsmo, both directions → (total, terms).
 
     Lpho = Σρ(I1, I2(p + wf))(1 − Of)/Σ(1 − Of) + Σρ(I2, I1(p + wb))(1 − Ob)/Σ(1 − Ob);
@@ -287,6 +307,7 @@ def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, 
         raise ValueError(f"flow_bw must have the shape of flow_fw {tuple(flow_fw.shape)}, got {tuple(flow_bw.shape)}")
     if occ is None:
         occ_fw, occ_bw = fb_occlusion(flow_fw, flow_bw, alpha1=alpha1, alpha2=alpha2)
+        occ_fw, occ_bw = guard_collapse(occ_fw, max_occluded), guard_collapse(occ_bw, max_occluded)
     else:
         occ_fw, occ_bw = (o.detach() for o in occ)
         _check_mask("occ_fw", occ_fw, flow_fw)
@@ -329,7 +350,8 @@ def multiscale_teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flows_fw: Se
                             flows_bw: Sequence[torch.Tensor], *, weights: Sequence[float] = LEVEL_WEIGHTS,
                             photometric: str = "census", smooth_weight: float = SMOOTH_WEIGHT,
                             use_occlusion: bool = True, alpha1: float = ALPHA1, alpha2: float = ALPHA2,
-                            beta: float = SMOOTH_BETA) -> tuple[torch.Tensor, dict]:
+                            beta: float = SMOOTH_BETA,
+                            max_occluded: float | None = MAX_OCCLUDED) -> tuple[torch.Tensor, dict]:
     """Σ_k weights[k]·L1(level k) over the network's pyramid (finest first) → (total, terms).
 
     flows_fw[k] / flows_bw[k] are B×2×h_k×w_k in pixels of their own resolution (flows[0] at the image
@@ -347,6 +369,7 @@ def multiscale_teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flows_fw: Se
     _check_4d("img1", img1, 3)
     _check_same_hw("flows_fw[0]", flows_fw[0], "img1", img1)
     occ_fw, occ_bw = fb_occlusion(flows_fw[0], flows_bw[0], alpha1=alpha1, alpha2=alpha2)
+    occ_fw, occ_bw = guard_collapse(occ_fw, max_occluded), guard_collapse(occ_bw, max_occluded)
     total = img1.new_zeros(())
     terms: dict = {"photometric": img1.new_zeros(()), "smoothness": img1.new_zeros(())}
     for k, (ffw, fbw) in enumerate(zip(flows_fw, flows_bw)):

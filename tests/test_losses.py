@@ -398,3 +398,24 @@ def test_multiscale_teacher_loss_survives_tiny_coarse_levels(kind):
                                        photometric=kind)
     total.backward()
     assert torch.isfinite(total) and all(torch.isfinite(f.grad).all() for f in fws)
+
+
+def test_collapse_guard_drops_the_mask_of_an_all_occluded_sample():
+    from tasks.losses import guard_collapse, teacher_loss
+
+    occ = torch.zeros(2, 1, 8, 10)
+    occ[0] = 1.0                      # sample 0: the fw-bw check says everything is occluded
+    occ[1, :, :, :3] = 1.0            # sample 1: 30 % occluded, a plausible mask
+    guarded = guard_collapse(occ, 0.5)
+    assert guarded[0].sum() == 0 and torch.equal(guarded[1], occ[1])
+    assert torch.equal(guard_collapse(occ, None), occ)
+    # inconsistent flows (fw = bw = +3 px) are "all occluded": unguarded the photometric loss vanishes,
+    # guarded it is the unmasked loss
+    g = torch.Generator().manual_seed(0)
+    img1, img2 = torch.rand(1, 3, 16, 20, generator=g), torch.rand(1, 3, 16, 20, generator=g)
+    flow = torch.full((1, 2, 16, 20), 3.0)
+    unguarded, _ = teacher_loss(img1, img2, flow, flow, smooth_weight=0.0, max_occluded=None)
+    guarded_loss, _ = teacher_loss(img1, img2, flow, flow, smooth_weight=0.0)
+    warmup, _ = teacher_loss(img1, img2, flow, flow, smooth_weight=0.0, use_occlusion=False)
+    assert float(unguarded) == 0.0
+    assert torch.allclose(guarded_loss, warmup)
