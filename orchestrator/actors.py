@@ -5,6 +5,7 @@ Everything here only forwards to ``tasks/``; paths (never tensors or state dicts
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from dataclasses import asdict
@@ -26,9 +27,34 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=True)
         return True
-    ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
-             runtime_env=env, log_to_driver=True)
+    with _loopback_only():
+        ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+                 runtime_env=env, log_to_driver=True)
     return True
+
+
+@contextlib.contextmanager
+def _loopback_only():
+    """Make a local Ray really bind to 127.0.0.1.
+
+    Ray 2.60 rewrites ``_node_ip_address="127.0.0.1"`` to the machine's routable address
+    (``services.resolve_ip_for_localhost``), and its GCS, raylet and worker gRPC servers then listen on all
+    interfaces. Ray keeps a node on loopback only when ``ray_constants.ENABLE_RAY_CLUSTER`` is off (its
+    single-machine mode); it is read at call time, so it is switched off just while the local Ray starts (joining a
+    cluster never goes through here). If a future Ray drops the constant this does nothing, and
+    tests/test_security.py::test_local_ray_binds_loopback_without_dashboard says so.
+    """
+    from ray._private import ray_constants
+
+    had = hasattr(ray_constants, "ENABLE_RAY_CLUSTER")
+    old = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    if had:
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        if had:
+            ray_constants.ENABLE_RAY_CLUSTER = old
 
 
 def _set_threads() -> int:
@@ -90,6 +116,7 @@ class TeacherActor(_StageActor):
         """Train to the configured step count from the newest valid checkpoint; returns the TrainResult as a dict."""
         from tasks.stages import train_teacher
 
+        self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_teacher(self.cfg, self.index, self.out_dir, on_progress=self._on_progress,
                                stop_after=stop_after, warn=self._warn)
         return asdict(result)
@@ -100,12 +127,16 @@ class StudentActor(_StageActor):
     """Stage 2 (and the fine-tuning stages): trains on the Parquet shards into its stage folder."""
 
     def train(self, shard_paths: list[str], init_checkpoint: str | None, out_dir: str,
-              stage_hash: str | None = None, stop_after: int | None = None) -> dict:
-        """Train (or resume) the student; returns the TrainResult as a dict."""
+              stage_hash: str | None = None, stop_after: int | None = None,
+              shard_sha256: list[str] | None = None) -> dict:
+        """Train (or resume) the student; with ``shard_sha256`` each shard is checked against it as it is read.
+        Returns the TrainResult as a dict."""
         from tasks.stages import train_student
 
+        self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_student(self.cfg, shard_paths, init_checkpoint, out_dir, stage_hash=stage_hash,
-                               on_progress=self._on_progress, stop_after=stop_after, warn=self._warn)
+                               on_progress=self._on_progress, stop_after=stop_after, warn=self._warn,
+                               shard_sha256=shard_sha256)
         return asdict(result)
 
     def finetune(self, init_checkpoint: str, out_dir: str, self_annotated: list[str] | None = None,
@@ -113,6 +144,7 @@ class StudentActor(_StageActor):
         """Supervised fine-tuning (or, with self-annotated shards, semi-supervised distillation)."""
         from tasks.stages import train_finetune
 
+        self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_finetune(self.cfg, init_checkpoint, out_dir, self_annotated=self_annotated,
                                 stage_hash=stage_hash, on_progress=self._on_progress, warn=self._warn)
         return asdict(result)

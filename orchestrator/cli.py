@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
 from pathlib import Path
 
-from tasks.errors import DistillFlowError
+from tasks.errors import DataError, DistillFlowError
 
 STAGES = ("teachers", "label", "student", "finetune")
 
@@ -67,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--confidence", metavar="OUT.png", help="also write the fw-bw confidence mask (white = confident)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
 
+    p = sub.add_parser("ablate", help="the paper's ablation in miniature (occlusion, smoothness, model and data "
+                                      "distillation; census / SSIM / brightness), one run directory per row")
+    _add_config_args(p)
+
     p = sub.add_parser("bench", help="performance benchmarks (ratios measured in one run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run of every benchmark)")
@@ -105,8 +110,8 @@ def _cmd_infer(args: argparse.Namespace) -> int:
 
     img1, img2 = read_image(args.img1), read_image(args.img2)
     if img1.shape != img2.shape:
-        raise DistillFlowError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
-                               f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
+        raise DataError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
+                        f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
     out = FlowPredictor(args.checkpoint, device=args.device).predict(img1, img2)
     if args.output.lower().endswith(".png"):
         write_kitti_flow(args.output, out["flow"])
@@ -134,7 +139,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
-COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "bench": _cmd_bench, "run": _cmd_pipeline,
+#: errors of a failed write that the CLI reports in one paragraph (no traceback)
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES)
+
+
+def _cause(exc: BaseException) -> BaseException:
+    """The user's error itself: an error raised inside a Ray actor or task arrives wrapped in a RayTaskError whose
+    text is the remote traceback; its ``cause`` is the original exception, whose message is the one to print."""
+    cause = getattr(exc, "cause", None)
+    return cause if isinstance(cause, BaseException) and isinstance(cause, (DistillFlowError, OSError)) else exc
+
+
+def _cmd_ablate(args: argparse.Namespace) -> int:
+    from orchestrator import ablate
+
+    return ablate.main(args)
+
+
+COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "bench": _cmd_bench, "run": _cmd_pipeline, "ablate": _cmd_ablate,
             **{s: _cmd_pipeline for s in STAGES}}
 
 
@@ -147,8 +169,21 @@ def main(argv: list[str] | None = None) -> int:
     except DistillFlowError as exc:
         if args.debug:
             raise
-        print(f"distillflow {args.command}: error: {exc}", file=sys.stderr)
+        print(f"distillflow {args.command}: error: {_cause(exc)}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:
+        cause = _cause(exc)
+        if args.debug or getattr(cause, "errno", None) not in WRITE_ERRNOS:
+            raise
+        # disk full / read-only / no permission while writing: every write is atomic, so nothing half-written is
+        # left under a final name and the same command continues from the last complete checkpoint or shard
+        # a failed write() names no file: name what the command writes (infer's output, the run directory)
+        target = getattr(cause, "filename", None) or getattr(args, "output", None) or getattr(args, "run_dir", None)
+        where = f" {target}" if target else ""
+        print(f"distillflow {args.command}: error: cannot write{where}: {cause.strerror or cause}. Free space (or "
+              f"fix the permissions) and run the same command again; it continues from the last complete "
+              f"checkpoint or shard", file=sys.stderr)
+        return DistillFlowError.exit_code
     except KeyboardInterrupt:
         print(f"distillflow {args.command}: interrupted; run the same command again to continue", file=sys.stderr)
         return 130

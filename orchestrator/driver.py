@@ -213,8 +213,12 @@ def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> 
             step = state.get("step", 0) if state else 0
             missing.append(f"t{i} (step {step}/{cfg.teacher.steps})")
             continue
-        valid = [str(p) for _, p in ckpt.list_checkpoints(out) if ckpt.verify_checkpoint(p)]
-        members.extend(valid[-cfg.labels.members_per_teacher:])
+        valid = [(step, str(p)) for step, p in ckpt.list_checkpoints(out) if ckpt.verify_checkpoint(p)]
+        if not valid or valid[-1][0] < cfg.teacher.steps:
+            # its final checkpoint fails its sha256 check: older ones would silently make another ensemble
+            missing.append(f"t{i} (its final checkpoint is missing or corrupt)")
+            continue
+        members.extend(p for _, p in valid[-cfg.labels.members_per_teacher:])
     if missing and not allow_partial:
         raise ConfigError(f"teachers not finished in {run.root}: {', '.join(missing)}. Run `distillflow teachers` "
                           f"(or `distillflow run`) to finish them, or pass --allow-partial to label with the "

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from tasks.errors import DataError
-from tasks.flow_io import read_flo, read_image, read_kitti_flow, read_mask, read_pfm
+from tasks.flow_io import flow_file_size, image_size, read_flo, read_image, read_kitti_flow, read_mask, read_pfm
 from tasks.io_atomic import is_temp_name
 from tasks.metrics import known_flow
 from tasks.sample import FlowDataset, FlowSample
@@ -661,3 +661,31 @@ def open_dataset(spec: str) -> FlowDataset:
     """Open a dataset from its SPEC ``KIND[:PATH][?key=value&...]`` (see :data:`KINDS`)."""
     parsed = parse_spec(spec)
     return _READERS[parsed.kind](parsed, spec.strip())
+
+
+def check_dataset(spec: str) -> FlowDataset:
+    """Open ``spec`` and check every pair from its files' headers only (no pixel is decoded): both frames exist, are
+    images and have one size, and ground-truth flow / masks are well-formed files of that size. DataError naming the
+    file otherwise. The driver calls it before it writes anything, so a bad input costs no training time."""
+    dataset = open_dataset(spec)
+    if len(dataset) == 0:
+        raise DataError(f"dataset {spec!r} has no image pairs: check the path and its layout")
+    if not isinstance(dataset, PairDataset):
+        return dataset  # generated (synthetic), bundled (motorcycle) or a video, whose frames share one size
+    sizes: dict[Path, tuple[int, int]] = {}
+
+    def size_of(path: Path, read=image_size) -> tuple[int, int]:
+        if path not in sizes:
+            sizes[path] = read(path)
+        return sizes[path]
+
+    for e in dataset.entries:
+        size = size_of(e.img1)
+        _check_size(size, size_of(e.img2), e.img2, e.img1)
+        for path in (e.flow, e.flow_noc):
+            if path is not None:
+                _check_size(size, size_of(path, flow_file_size), path, e.img1)
+        for path in (e.occ, e.invalid):
+            if path is not None:
+                _check_size(size, size_of(path), path, e.img1)
+    return dataset

@@ -43,27 +43,33 @@ def _check_flow_shape(flow: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- Middlebury .flo
 
 
-def read_flo(path: str | os.PathLike) -> np.ndarray:
-    """Read a Middlebury .flo file into an H×W×2 float32 array (u, v)."""
-    data = _read_bytes(path, ".flo flow")
-    if len(data) < 12:
-        raise DataError(f"{path} is not a .flo file: {len(data)} bytes, shorter than the 12-byte header")
-    (magic,) = struct.unpack("<f", data[:4])
+def _flo_shape(path: str | os.PathLike, header: bytes, length: int) -> tuple[int, int]:
+    """(H, W) announced by a .flo header, checked against the file's byte length; DataError naming the file."""
+    if length < 12:
+        raise DataError(f"{path} is not a .flo file: {length} bytes, shorter than the 12-byte header")
+    (magic,) = struct.unpack("<f", header[:4])
     if magic != np.float32(FLO_MAGIC):
         raise DataError(
             f"{path} is not a .flo file: magic number {magic!r}, expected {FLO_MAGIC} "
             "(the file is corrupt or in another format)"
         )
-    width, height = struct.unpack("<ii", data[4:12])
+    width, height = struct.unpack("<ii", header[4:12])
     if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
         raise DataError(f"{path}: .flo header announces {width}×{height} pixels, not a sane size (corrupt file)")
     expected = 12 + 8 * width * height
-    if len(data) != expected:
-        state = "truncated" if len(data) < expected else "oversized"
+    if length != expected:
+        state = "truncated" if length < expected else "oversized"
         raise DataError(
-            f"{path}: .flo file is {state}: {len(data)} bytes, expected {expected} for "
+            f"{path}: .flo file is {state}: {length} bytes, expected {expected} for "
             f"{width}×{height}×2 float32 plus the 12-byte header (re-download or re-write it)"
         )
+    return height, width
+
+
+def read_flo(path: str | os.PathLike) -> np.ndarray:
+    """Read a Middlebury .flo file into an H×W×2 float32 array (u, v)."""
+    data = _read_bytes(path, ".flo flow")
+    height, width = _flo_shape(path, data[:12], len(data))
     return np.frombuffer(data, dtype="<f4", offset=12).reshape(height, width, 2).astype(np.float32)
 
 
@@ -87,21 +93,24 @@ def _decode_png(path: str | os.PathLike, what: str) -> np.ndarray:
     return img
 
 
-def read_kitti_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a KITTI flow PNG: ``(flow H×W×2 float32, valid H×W bool)``; invalid pixels get flow 0."""
-    raw = _decode_png(path, "KITTI flow PNG")
-    if raw.ndim != 3 or raw.shape[2] != 3:
-        channels = 1 if raw.ndim == 2 else raw.shape[2]
+def _check_kitti_layout(path: str | os.PathLike, channels: int, bits: int) -> None:
+    """DataError unless an image is what a KITTI flow PNG is: 3 channels of 16 bits."""
+    if channels != 3:
         raise DataError(
             f"{path} is a {channels}-channel image, but a KITTI flow PNG has 3 channels (u, v, valid): "
             "pass the flow_occ/flow_noc file, not an image or mask"
         )
-    if raw.dtype != np.uint16:
-        bits = raw.dtype.itemsize * 8
+    if bits != 16:
         raise DataError(
             f"{path} is a {bits}-bit PNG, but KITTI flow is stored as a 16-bit PNG "
             "((value - 2^15)/64): pass the flow_occ/flow_noc file, not an image or a flow picture"
         )
+
+
+def read_kitti_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a KITTI flow PNG: ``(flow H×W×2 float32, valid H×W bool)``; invalid pixels get flow 0."""
+    raw = _decode_png(path, "KITTI flow PNG")
+    _check_kitti_layout(path, 1 if raw.ndim == 2 else raw.shape[2], raw.dtype.itemsize * 8)
     bgr = raw.astype(np.float32)
     # on disk R, G = u, v and B = valid; cv2 decodes to B, G, R
     flow = np.stack([bgr[..., 2], bgr[..., 1]], axis=-1)
@@ -247,3 +256,99 @@ def _write_encoded(path: str | os.PathLike, img: np.ndarray, suffix: str) -> Non
     if not ok:
         raise DataError(f"cannot encode an image as {suffix!r} for {path} (use .png, .jpg, .ppm, .bmp or .tif)")
     atomic_write_bytes(path, buf.tobytes())
+
+
+# ---------------------------------------------------------------- sizes from file headers (no decoding)
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: PNG colour type -> channels
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+#: JPEG start-of-frame markers (they hold the size); C4, C8 and CC are other segments
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def _head(path: str | os.PathLike, what: str, n: int) -> bytes:
+    """The first ``n`` bytes of a file; DataError when it is missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} file {path} does not exist (check the path or the dataset layout)")
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(n)
+    except OSError as exc:
+        raise DataError(f"cannot read {what} file {path}: {exc.strerror or exc} (check its permissions)") from exc
+
+
+def _png_header(data: bytes) -> tuple[int, int, int, int] | None:
+    """(H, W, bit depth, channels) from a PNG's IHDR chunk, or None when ``data`` is not a PNG."""
+    if len(data) < 26 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", data[16:24])
+    return height, width, data[24], _PNG_CHANNELS.get(data[25], 0)
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) from a JPEG's start-of-frame segment, or None when not found in ``data``."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
+        if marker in _JPEG_SOF and pos + 9 <= len(data):
+            height, width = struct.unpack(">HH", data[pos + 5:pos + 9])
+            return height, width
+        pos += 2 + length
+    return None
+
+
+def _pnm_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) from a binary or ASCII PGM/PPM header, or None when ``data`` is not one."""
+    if data[:2] not in (b"P2", b"P3", b"P5", b"P6"):
+        return None
+    tokens: list[bytes] = []
+    for line in data[2:].split(b"\n"):
+        tokens += line.split(b"#", 1)[0].split()
+        if len(tokens) >= 2:
+            try:
+                return int(tokens[1]), int(tokens[0])
+            except ValueError:
+                return None
+    return None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of an image from its header (PNG, JPEG, PGM/PPM; other formats are decoded), without reading the
+    pixels; DataError naming the file when it is missing or not an image."""
+    data = _head(path, "image", 1 << 16)
+    png = _png_header(data)
+    size = png[:2] if png else _jpeg_size(data) or _pnm_size(data)
+    if size is None or min(size) <= 0:
+        size = read_image(path).shape[:2]  # BMP, TIFF, or an unusual header: decode it (DataError if it is not)
+    return int(size[0]), int(size[1])
+
+
+def flow_file_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of a ground-truth flow file from its header: a .flo (magic, size and byte length checked) or a KITTI
+    PNG (must be 3-channel 16-bit); other formats (.pfm) are read. DataError naming the file when malformed."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".flo":
+        header = _head(path, ".flo flow", 12)
+        return _flo_shape(path, header, Path(path).stat().st_size)
+    if suffix == ".png":
+        png = _png_header(_head(path, "KITTI flow PNG", 32))
+        if png is None:
+            raw = _decode_png(path, "KITTI flow PNG")  # not a PNG at all: DataError, or a misnamed image
+            _check_kitti_layout(path, 1 if raw.ndim == 2 else raw.shape[2], raw.dtype.itemsize * 8)
+            return raw.shape[:2]
+        _check_kitti_layout(path, png[3], png[2])
+        return png[0], png[1]
+    return read_pfm(path).shape[:2]

@@ -72,7 +72,8 @@ class TeacherObjective:
         use_occ = t.occlusion and step >= self.warmup_steps
         total, terms = losses.multiscale_teacher_loss(
             batch["img1"], batch["img2"], fw, bw, weights=t.level_weights, photometric=t.photometric,
-            smooth_weight=t.smooth_weight, use_occlusion=use_occ, alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2)
+            smooth_weight=t.smooth_weight, use_occlusion=use_occ, alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2,
+            max_occluded=t.max_occluded if t.max_occluded < 1 else None)
         return total, _scalars(terms)
 
 
@@ -102,12 +103,17 @@ class ShardStream:
     """The rows of a list of shards in a seeded, shard-blocked shuffle: each epoch permutes the shards and the rows
     inside each shard, so a reader holds one or two shards in memory at a time (bounded memory)."""
 
-    def __init__(self, shard_paths: Sequence[str | Path], *, seed: int, cache: int = 2):
+    def __init__(self, shard_paths: Sequence[str | Path], *, seed: int, cache: int = 2,
+                 sha256: Sequence[str] | None = None):
         import pyarrow.parquet as pq
 
         if not shard_paths:
             raise DataError("no pseudo-label shards to train the student on; run `distillflow label` first")
         self.paths = [str(p) for p in shard_paths]
+        if sha256 is not None and len(sha256) != len(self.paths):
+            raise ValueError(f"got {len(sha256)} sha256 values for {len(self.paths)} shards")
+        #: the sha256 the label manifest recorded per shard: each shard is checked against it whenever it is read
+        self.sha256 = [str(h).lower() for h in sha256] if sha256 is not None else None
         self.counts = [pq.ParquetFile(p).metadata.num_rows for p in self.paths]
         self.n = int(sum(self.counts))
         if self.n == 0:
@@ -131,11 +137,33 @@ class ShardStream:
         if shard in self._cache:
             self._cache.move_to_end(shard)
             return self._cache[shard]
-        rows = list(shard_rows(read_shard(self.paths[shard])))
+        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard])))
         self._cache[shard] = rows
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return rows
+
+    def _read(self, shard: int):
+        """The shard's table, parsed from the very bytes whose sha256 was checked (no window for a swap between
+        the check and the read); DataError when they differ from the manifest's."""
+        import hashlib
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from tasks.storage import locate
+
+        fs, location = locate(self.paths[shard])
+        data = fs.read_bytes(location)
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != self.sha256[shard]:
+            raise DataError(f"pseudo-label shard {location} changed since it was labelled: its sha256 is "
+                            f"{digest[:16]}…, the label manifest records {self.sha256[shard][:16]}…; the student does "
+                            f"not train on it. Rerun `distillflow run` (or `distillflow label`) to recompute it")
+        try:
+            return pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+        except (pa.ArrowException, OSError) as err:
+            raise DataError(f"shard {location} cannot be read as Parquet ({err}); rerun `distillflow label`") from err
 
     def row(self, k: int) -> dict:
         """Row ``k`` of the endless stream (sample k of the run)."""
@@ -225,15 +253,19 @@ class StudentObjective:
 
 def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoint: str | Path | None,
                   out_dir: str | Path, *, stage_hash: str | None = None, on_progress: Callable[[Progress], None] | None = None,
-                  stop_after: int | None = None, warn: Callable[[str], None] | None = None) -> TrainResult:
-    """Train (or resume) the student from the shards, starting from a teacher checkpoint's weights."""
+                  stop_after: int | None = None, warn: Callable[[str], None] | None = None,
+                  shard_sha256: Sequence[str] | None = None) -> TrainResult:
+    """Train (or resume) the student from the shards, starting from a teacher checkpoint's weights.
+
+    ``shard_sha256`` (the label manifest's hashes): every shard read is checked against it (DataError if changed).
+    """
     from tasks.checkpoint import load_model_weights
 
     seed = cfg.seed * 1000 + 500
     seed_everything(seed)
     model = build_stage_model(cfg)
     init_state = load_model_weights(init_checkpoint)[0] if init_checkpoint else None
-    objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed), seed=seed)
+    objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed, sha256=shard_sha256), seed=seed)
     extra = {"arch": cfg.model.arch, "width": cfg.model.width,
              "config_hash": stage_hash or config_hash(cfg, section="student"),
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}

@@ -31,9 +31,9 @@ def ray_session():
     """One local Ray for the whole test session: 2 CPUs, bound to 127.0.0.1, no dashboard."""
     import ray
 
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
-                 runtime_env={"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}})
+    from orchestrator.actors import init_ray
+
+    init_ray(address=None, num_cpus=2)  # the project's own local start: loopback only, no dashboard
     yield ray
     ray.shutdown()
 
