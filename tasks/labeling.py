@@ -45,7 +45,7 @@ def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence
     t0 = time.perf_counter()
     cfg = from_dict(cfg_dict)
     device = choose_device(cfg.device)
-    ensemble = load_members(members, device=device)
+    ensemble = load_members(members, device=device, reuse=True)  # a worker's next shard skips the load
     t_load = time.perf_counter() - t0
     datasets = {}
     samples = []

@@ -19,9 +19,63 @@ from tasks.sample import FlowSample
 from tasks.train import predict_pair
 
 
-def load_members(paths: Sequence[str | Path], *, device: torch.device) -> list[tuple[torch.nn.Module, dict]]:
-    """Load every ensemble member once (each checkpoint's sha256 checked, weights only)."""
-    return [load_flow_model(p, device=device) for p in paths]
+#: the ensemble a ``reuse=True`` call loaded last in this process: (key, members); one ensemble at most
+_REUSED: tuple[tuple, list] | None = None
+
+
+def _load_member(path: str | Path, *, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """Like :func:`tasks.infer.load_flow_model`, but the network is built on the meta device and takes the checkpoint's
+    tensors directly, skipping a random initialisation that would be overwritten anyway."""
+    from models import build_model
+    from tasks import checkpoint as ckpt
+    from tasks.errors import CheckpointError
+
+    state_dict, extra = ckpt.load_model_weights(path)
+    arch, width = extra.get("arch"), extra.get("width")
+    if arch is None or width is None:
+        return load_flow_model(path, device=device)  # raises the CheckpointError naming the file
+    with torch.device("meta"):
+        model = build_model(arch, width=float(width))
+    try:
+        model.load_state_dict(state_dict, assign=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"checkpoint {path} does not fit the network {arch} (width {width}): {exc}") from None
+    if any(t.is_meta for t in (*model.parameters(), *model.buffers())):  # state not covered by the checkpoint
+        return load_flow_model(path, device=device)
+    return model.to(device).eval(), extra
+
+
+def load_members(paths: Sequence[str | Path], *, device: torch.device,
+                 reuse: bool = False) -> list[tuple[torch.nn.Module, dict]]:
+    """Load every ensemble member once (each checkpoint's sha256 checked, weights only).
+
+    ``reuse=True`` (the labelling task): a process that labels several shards with the same ensemble builds it once.
+    The members are keyed by their paths, checkpoint hashes and device; every file's sha256 is still checked against
+    its sidecar on each call (a damaged checkpoint raises as without reuse). The caller must not modify them.
+    """
+    global _REUSED
+    key = None
+    if reuse and paths:
+        from tasks.checkpoint import checkpoint_fingerprint, verify_checkpoint
+        from tasks.errors import CheckpointError
+
+        try:
+            key = (tuple(str(p) for p in paths), checkpoint_fingerprint(paths), str(device))
+        except CheckpointError:
+            key = None  # a missing or malformed sidecar: the load below raises the error naming it
+        if key is not None and _REUSED is not None and _REUSED[0] == key and all(map(verify_checkpoint, paths)):
+            return list(_REUSED[1])
+        _REUSED = None  # free the previous ensemble before loading the next
+    members = [_load_member(p, device=device) for p in paths]
+    if key is not None:
+        _REUSED = (key, members)
+    return list(members)
+
+
+def forget_reused_members() -> None:
+    """Drop the ensemble kept by ``load_members(..., reuse=True)`` (frees its memory)."""
+    global _REUSED
+    _REUSED = None
 
 
 @torch.no_grad()

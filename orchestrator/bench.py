@@ -1,0 +1,159 @@
+"""``distillflow bench [--json] [--quick]``: the performance benchmarks (tasks.benchmarks) and the Ray one.
+
+The Ray benchmark compares, in interleaved rounds, two short teacher runs (a) one after the other in one fresh
+process with 2 torch threads, (b) as two ``TeacherActor``s in parallel with 1 CPU each, and (c) as two bare
+subprocesses in parallel with 1 thread each (every variant starts cold, as a real run does):
+``parallel_speedup`` = a / b and ``overhead_vs_processes`` = b / c − 1 (medians of per-round ratios).
+Output: an aligned table, or with ``--json`` exactly one JSON object on stdout (progress on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterator
+
+import ray
+import torch
+
+from orchestrator import actors
+from tasks import benchmarks as bm
+from tasks.config import to_dict
+
+
+@contextlib.contextmanager
+def stdout_to_stderr() -> Iterator[object]:
+    """Send everything written to stdout (Python, C code, child processes, Ray's log forwarding) to stderr;
+    yields a text stream on the real stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    real = os.fdopen(os.dup(saved), "w", encoding="utf-8")
+    old_stdout = sys.stdout
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    try:
+        yield real
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        sys.stdout = old_stdout
+        real.close()
+
+
+def run_teachers_ray(cfg_dict: dict, out_dirs: list[str], *, num_gpus: float) -> float:
+    """Seconds from creating one TeacherActor (1 CPU) per output folder to all their ``train`` results."""
+    t0 = time.perf_counter()
+    running = [actors.TeacherActor.options(num_cpus=1, num_gpus=num_gpus).remote(cfg_dict, i, out)
+               for i, out in enumerate(out_dirs)]
+    try:
+        ray.get([a.train.remote() for a in running])
+        return time.perf_counter() - t0
+    finally:
+        actors.kill(running)
+        _wait_for_cpus(len(out_dirs))
+
+
+def _wait_for_cpus(n: int, *, timeout: float = 30.0) -> None:
+    """Block until ``n`` CPUs are free again (killed actors release theirs asynchronously)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if ray.available_resources().get("CPU", 0.0) >= n:
+            return
+        time.sleep(0.1)
+
+
+def bench_ray(settings: bm.BenchSettings, *, workdir: Path, num_gpus: float) -> dict:
+    """Interleaved rounds of sequential (2 threads) / Ray actors (1 CPU each) / bare processes (1 thread each)."""
+    cfg = bm.ray_teacher_config(settings)
+    cfg_dict = to_dict(cfg)
+    counter = iter(range(10**6))
+
+    def fresh_dirs() -> list[str]:
+        k = next(counter)
+        return [str(workdir / f"round{k}" / f"t{i}") for i in range(2)]
+
+    cases = {
+        "sequential": lambda: bm.run_teachers_sequential(cfg, fresh_dirs(), threads=2),
+        "ray": lambda: run_teachers_ray(cfg_dict, fresh_dirs(), num_gpus=num_gpus),
+        "processes": lambda: bm.run_teachers_parallel(cfg, fresh_dirs(), threads=1),
+    }
+    bm.log(f"ray: 2 teachers × {settings.teacher_steps} steps, {settings.ray_repeats} rounds")
+    times = bm.interleave(cases, repeats=settings.ray_repeats, device=torch.device("cpu"), warmup=0)
+    return {
+        "teacher_steps": settings.teacher_steps, "workers": 2,
+        "sequential_s": bm.median(times["sequential"]), "ray_s": bm.median(times["ray"]),
+        "processes_s": bm.median(times["processes"]),
+        # speed-up = t(one after the other, 2 threads) / t(two actors, 1 CPU each)
+        "parallel_speedup": bm.paired_ratio(times["sequential"], times["ray"]),
+        # overhead = t(two actors) / t(two bare processes) − 1
+        "overhead_vs_processes": bm.paired_ratio(times["ray"], times["processes"]) - 1.0,
+        "process_speedup": bm.paired_ratio(times["sequential"], times["processes"]),
+    }
+
+
+def _ray_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> dict:
+    """The Ray benchmark on the running Ray, or on a local one started (and stopped) here."""
+    t0 = time.perf_counter()
+    started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2),
+                              num_gpus=1 if device.type == "cuda" else None)
+    try:
+        ray_init_s = time.perf_counter() - t0
+        out = bench_ray(settings, workdir=workdir, num_gpus=0.5 if device.type == "cuda" else 0.0)
+        out["ray_init_s"] = ray_init_s
+        return out
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_benchmarks(*, quick: bool) -> dict:
+    """Every benchmark; the report as one JSON-able dict (``bench_s`` in each section: its own run time)."""
+    from tasks.train import choose_device
+
+    t_start = time.perf_counter()
+    device = choose_device("auto")
+    settings = bm.bench_settings(quick=quick, device=device)
+    report = dict(bm.device_info(device), quick=quick)
+    results: dict[str, dict] = {}
+
+    def section(name: str, fn) -> object:
+        t0 = time.perf_counter()
+        value = fn()
+        out = value[0] if isinstance(value, tuple) else value
+        results[name] = dict(out, bench_s=time.perf_counter() - t0)
+        return value
+
+    with tempfile.TemporaryDirectory(prefix="distillflow-bench-") as tmp:
+        work = Path(tmp)
+        section("train_step", lambda: bm.bench_train_step(settings, device=device))
+        section("inference", lambda: bm.bench_inference(settings, device=device))
+        section("cost_volume", lambda: bm.bench_cost_volume(settings, device=device))
+        _, labelled = section("labeling", lambda: bm.bench_labeling(settings, device=device,
+                                                                     workdir=work / "labeling"))
+        section("ray", lambda: _ray_section(settings, workdir=work / "ray", device=device))
+        section("student_input", lambda: bm.bench_student_input(
+            settings, shards=labelled["shards"], sha256=labelled["sha256"], init_checkpoint=labelled["members"][0],
+            label_config=labelled["config"], workdir=work))
+    report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
+    report["targets"] = bm.target_summary(report["benchmarks"])
+    report["wall_s"] = time.perf_counter() - t_start
+    return report
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry of ``distillflow bench``."""
+    quick = bool(getattr(args, "quick", False))
+    with stdout_to_stderr() as real_stdout:
+        report = run_benchmarks(quick=quick)
+        text = json.dumps(report, indent=None if getattr(args, "json", False) else 2) \
+            if getattr(args, "json", False) else bm.format_table(report)
+        real_stdout.write(text + "\n")
+    return 0

@@ -1,0 +1,202 @@
+"""`distillflow bench`: FLOP counting against analytic counts, the timing/ratio helpers, and one --quick run whose
+JSON must hold every benchmark with finite values, exact cost volume and an exact float32 shard round trip."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from tasks import benchmarks as bm
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: every measure each section must report (the targeted ones are {"value", "target", "meets_target"} records)
+EXPECTED = {
+    "train_step": ["peak_matmul_gflops", "peak_conv2d_gflops", "peak_gflops", "fraction_of_peak"],
+    "inference": [],
+    "cost_volume": ["fast_ms", "loop_ms", "speedup", "speedup_fwd_bwd", "max_abs_diff", "grad_max_abs_diff"],
+    "labeling": ["pairs_per_s", "label_shard_s", "pure_model_s", "load_members_s", "overhead_vs_inference",
+                 "overhead_first_shard", "bytes_per_pair", "roundtrip_max_abs_err"],
+    "ray": ["sequential_s", "ray_s", "processes_s", "parallel_speedup", "overhead_vs_processes", "ray_init_s"],
+    "student_input": ["wall_s", "data_wait_s", "wait_fraction"],
+}
+#: measures that are differences of times, so legitimately negative on a noisy machine (but > -1)
+SIGNED = {"overhead_vs_inference", "overhead_first_shard", "overhead_vs_processes", "max_abs_diff",
+          "grad_max_abs_diff", "roundtrip_max_abs_err", "shard_vs_direct_max_abs_diff", "data_wait_s",
+          "wait_fraction"}
+
+
+def analytic_conv_flops(b, c_in, c_out, h, w, k, stride, pad, groups=1):
+    """Independent count: every output element is a dot product of length c_in/groups·k² (a mul and an add each)."""
+    ho = (h + 2 * pad - k) // stride + 1
+    wo = (w + 2 * pad - k) // stride + 1
+    return 2 * (b * c_out * ho * wo) * (c_in // groups) * k * k
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# FLOP counting
+
+@pytest.mark.parametrize("groups", [1, 2])
+def test_conv_flops_forward_and_backward_match_analytic(groups):
+    conv = torch.nn.Conv2d(4, 6, kernel_size=3, stride=2, padding=1, groups=groups)
+    x = torch.randn(2, 4, 17, 23, requires_grad=True)
+    fwd = analytic_conv_flops(2, 4, 6, 17, 23, 3, 2, 1, groups)
+    assert bm.conv2d_flops(batch=2, in_channels=4, out_channels=6, out_hw=(9, 12), kernel=(3, 3),
+                           groups=groups) == fwd
+    with torch.no_grad():
+        assert bm.count_flops(lambda: conv(x)) == fwd
+    # backward: the input gradient and the weight gradient cost one forward each
+    assert bm.count_flops(lambda: conv(x).sum().backward()) == 3 * fwd
+    # an input that needs no gradient (the images): only the weight gradient
+    assert bm.count_flops(lambda: conv(x.detach()).sum().backward()) == 2 * fwd
+
+
+def test_transposed_conv_flops_match_analytic():
+    up = torch.nn.ConvTranspose2d(3, 5, kernel_size=4, stride=2, padding=1)
+    x = torch.randn(2, 3, 6, 7, requires_grad=True)
+    fwd = 2 * (2 * 3 * 6 * 7) * 5 * 4 * 4  # every input element scatters a 5×4×4 slab: a mul and an add each
+    assert bm.count_flops(lambda: up(x).sum().backward()) == 3 * fwd
+
+
+def test_matmul_and_inplace_batched_matmul_flops():
+    a, b = torch.randn(5, 7), torch.randn(7, 3)
+    assert bm.count_flops(lambda: a @ b) == bm.matmul_flops(5, 7, 3) == 2 * 5 * 7 * 3
+    acc, x, y = torch.zeros(4, 5, 3), torch.randn(4, 5, 7), torch.randn(4, 7, 3)
+    assert bm.count_flops(lambda: acc.baddbmm_(x, y)) == 2 * 4 * 5 * 7 * 3  # the cost volume's backward
+
+
+def test_conv_flops_rejects_bad_groups():
+    with pytest.raises(ValueError, match="groups"):
+        bm.conv2d_flops(batch=1, in_channels=3, out_channels=4, out_hw=(2, 2), kernel=(3, 3), groups=2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the labelling speed-ups: members built on the meta device, and reused across shards
+
+@pytest.mark.parametrize("arch", ["irr_pwc", "pwc"])
+def test_fast_member_load_equals_load_flow_model_and_reuse_still_verifies(tmp_path, arch):
+    from tasks.errors import CheckpointError
+    from tasks.infer import load_flow_model
+    from tasks.pseudo_label import forget_reused_members, load_members
+
+    cpu = torch.device("cpu")
+    paths = bm.make_checkpoints(tmp_path, teachers=1, members_per_teacher=2, width=0.25, arch=arch)
+    x1, x2 = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    fast = load_members(paths, device=cpu)
+    with torch.no_grad():
+        for (model, extra), path in zip(fast, paths):
+            reference, _ = load_flow_model(path, device=cpu)
+            assert not model.training and extra["arch"] == arch
+            assert all(torch.equal(a, b) for a, b in zip(model(x1, x2), reference(x1, x2)))
+    try:
+        first = load_members(paths, device=cpu, reuse=True)
+        assert [m for m, _ in load_members(paths, device=cpu, reuse=True)] == [m for m, _ in first]
+        data = bytearray(Path(paths[1]).read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        Path(paths[1]).write_bytes(bytes(data))
+        with pytest.raises(CheckpointError, match="corrupt"):
+            load_members(paths, device=cpu, reuse=True)  # a damaged file is caught even when reused
+    finally:
+        forget_reused_members()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# timing and ratio helpers
+
+def test_interleave_alternates_order_and_drops_warmup():
+    calls = []
+    cases = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    times = bm.interleave(cases, repeats=3, device=torch.device("cpu"), warmup=1)
+    assert calls == ["a", "b", "b", "a", "a", "b", "b", "a"]
+    assert {k: len(v) for k, v in times.items()} == {"a": 3, "b": 3}
+    assert all(t >= 0 for v in times.values() for t in v)
+    with pytest.raises(ValueError, match="repeats"):
+        bm.interleave(cases, repeats=0, device=torch.device("cpu"))
+
+
+def test_paired_ratio_is_median_of_round_ratios():
+    assert bm.paired_ratio([2.0, 9.0, 4.0], [1.0, 3.0, 1.0]) == 3.0  # ratios 2, 3, 4
+    with pytest.raises(ValueError, match="equally long"):
+        bm.paired_ratio([1.0], [1.0, 2.0])
+
+
+def test_check_target_and_summary():
+    assert bm.check_target(2.5, ">=", 2.0) == {"value": 2.5, "target": ">= 2", "meets_target": True}
+    assert not bm.check_target(0.2, "<=", 0.1)["meets_target"]
+    assert not bm.check_target(math.nan, "<=", 0.1)["meets_target"]
+    out = bm.attach_targets("cost_volume", {"speedup": 1.5, "max_abs_diff": 0.0, "fast_ms": 3.0})
+    assert out["fast_ms"] == 3.0 and out["speedup"]["meets_target"] is False
+    assert bm.target_summary({"cost_volume": out}) == {"all_met": False, "met": ["cost_volume.max_abs_diff"],
+                                                        "missed": ["cost_volume.speedup"]}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# one --quick run of the whole command
+
+@pytest.fixture(scope="module")
+def quick_report():
+    env = dict(os.environ, OMP_NUM_THREADS="1", RAY_USAGE_STATS_ENABLED="0")
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.run([sys.executable, "-m", "orchestrator", "bench", "--json", "--quick"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)  # exactly one JSON object on stdout: progress and Ray logs went to stderr
+
+
+def _value(entry):
+    return entry["value"] if isinstance(entry, dict) else entry
+
+
+@pytest.mark.slow
+def test_quick_bench_reports_every_benchmark(quick_report):
+    r = quick_report
+    assert r["quick"] is True and r["device_type"] in ("cpu", "cuda")
+    assert r["device"] and r["torch"] == str(torch.__version__) and r["threads"] >= 1
+    assert list(r["benchmarks"]) == list(bm.SECTIONS)
+    for section, keys in EXPECTED.items():
+        results = r["benchmarks"][section]
+        assert set(keys) <= set(results), (section, sorted(set(keys) - set(results)))
+        for measure, entry in results.items():
+            value = _value(entry)
+            if isinstance(value, str) or isinstance(value, list):
+                continue
+            assert math.isfinite(value), (section, measure, value)
+            if measure in SIGNED:
+                assert value > -1, (section, measure, value)
+            else:
+                assert value > 0, (section, measure, value)
+    inference = r["benchmarks"]["inference"]
+    for method in ("model", "dis", "farneback"):
+        assert sum(k.startswith(f"{method}_ms_") for k in inference) == 2
+    train = r["benchmarks"]["train_step"]
+    assert sum(k.startswith("samples_per_s_") for k in train) == 2
+    assert train["peak_gflops"] == max(train["peak_matmul_gflops"], train["peak_conv2d_gflops"])
+
+
+@pytest.mark.slow
+def test_quick_bench_exactness_and_targets(quick_report):
+    b = quick_report["benchmarks"]
+    assert b["cost_volume"]["max_abs_diff"]["value"] <= 1e-4
+    assert b["cost_volume"]["grad_max_abs_diff"] <= 1e-4
+    assert b["labeling"]["roundtrip_max_abs_err"] == 0.0  # float32 flows stored as they are
+    assert b["labeling"]["shard_vs_direct_max_abs_diff"] == 0.0
+    for (section, measure), (comparison, threshold) in bm.TARGETS.items():
+        entry = b[section][measure]
+        assert entry["target"] == f"{comparison} {threshold:g}"
+        holds = entry["value"] >= threshold if comparison == ">=" else entry["value"] <= threshold
+        assert entry["meets_target"] == holds, (section, measure, entry)
+    summary = quick_report["targets"]
+    assert len(summary["met"]) + len(summary["missed"]) == len(bm.TARGETS)
+    assert summary["all_met"] == (not summary["missed"])
+    table = bm.format_table(quick_report)
+    header = table.splitlines()[1].split()
+    assert header == ["benchmark", "measure", "value", "target", "ok"]
+    for section, measure in bm.TARGETS:
+        assert any(line.split()[:2] == [section, measure] for line in table.splitlines())
