@@ -35,18 +35,23 @@ class RunDirectory:
     @classmethod
     def open(cls, root: str | os.PathLike, cfg: Config, *, force: bool = False) -> "RunDirectory":
         """Create or reopen ``root``; a directory made with another config is refused unless ``force``."""
-        text = str(root)
-        if "://" in text and not text.startswith("file://"):
-            raise ConfigError(
-                f"run directory {text}: this version trains into a local (or mounted) directory only; mount the "
-                f"bucket (e.g. s3fs, gcsfuse) or give a shared filesystem path")
-        path = Path(text[len("file://"):] if text.startswith("file://") else text).expanduser().resolve()
+        path = cls.resolve_root(root)
         if path.exists() and not path.is_dir():
             raise ConfigError(f"run directory {path} exists and is not a directory; choose another --run-dir")
         path.mkdir(parents=True, exist_ok=True)
         run = cls(path, cfg, force=force)
         run._bind_config()
         return run
+
+    @staticmethod
+    def resolve_root(root: str | os.PathLike) -> Path:
+        """The absolute local path of a run directory given as a path or a ``file://`` URI."""
+        text = str(root)
+        if "://" in text and not text.startswith("file://"):
+            raise ConfigError(
+                f"run directory {text}: this version trains into a local (or mounted) directory only; mount the "
+                f"bucket (e.g. s3fs, gcsfuse) or give a shared filesystem path")
+        return Path(text[len("file://"):] if text.startswith("file://") else text).expanduser().resolve()
 
     def _bind_config(self) -> None:
         new_hash = config_hash(self.cfg)

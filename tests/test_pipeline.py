@@ -197,3 +197,27 @@ def test_job_submission_runs_the_tiny_preset(tmp_path):
         os.killpg(head.pid, signal.SIGKILL)
         head.wait(timeout=30)
         shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_finetune_then_semi_supervised_distillation(tiny_run, tmp_path):
+    """Supervised fine-tuning on labelled pairs (standardised inputs), then self-annotation of the raw training
+    data with the fine-tuned model and training on the mix; both stages resume like the others."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    stage = ["--set", "finetune.enabled=true", "--set", 'finetune.data=["synthetic?split=train&n=4&size=64x96"]',
+             "--set", "finetune.steps=6", "--set", "finetune.ckpt_every=3", "--set", "finetune.batch_size=2",
+             "--set", "finetune.crop=[64, 96]", "--set", "finetune.semi_supervised=true",
+             "--set", "finetune.semi_steps=4"]
+    assert cli(["finetune", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force", *stage]) == 0
+    for folder, steps in (("finetune", 6), ("semi", 4)):
+        found = ckpt.latest_valid_checkpoint(run_dir / folder)
+        assert found is not None and found[0] == steps
+        assert found[2]["extra"]["input_norm"] == "standardize"
+    semi_manifest = json.loads((run_dir / "semi" / "labels" / "manifest.json").read_text())
+    assert len(semi_manifest["members"]) == 1 and semi_manifest["members"][0].startswith("finetune/")
+    assert sum(s["rows"] for s in semi_manifest["shards"]) == 16
+    # the whole run with the same settings now reuses everything but evaluates the fine-tuned models too
+    assert _run(run_dir, *stage) == 0
+    report = _report(run_dir)
+    assert report["stages"]["finetune"]["status"] == "reused"
+    assert {"finetuned", "semi"} <= {r["model"] for r in report["results"]}

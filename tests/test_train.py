@@ -186,9 +186,20 @@ def test_device_is_chosen_at_run_time():
     assert choose_device("cpu").type == "cpu"
 
 
-def test_teacher_learns_flow_well_below_zero_flow(tmp_path):
+@pytest.mark.slow
+def test_teacher_learns_flow_below_zero_flow_on_the_held_out_split(tmp_path):
+    """300 steps of stage 1 (about 100 s on one core) already beat zero flow on unseen scenes; an untrained network
+    is worse than zero flow. Calibrated once: 3.18 px against zero flow's 3.40 (the demo trains longer)."""
+    from tasks.baselines import classical_flow
     from tasks.datasets import open_dataset
     from tasks.evaluate import evaluate
     from tasks.infer import FlowPredictor
 
-    pytest.skip("calibrated once the demo settings are tuned")
+    cfg = load_config(preset="tiny", overrides=[
+        "train_data=[\"synthetic?split=train&n=64&size=64x96\"]", "teacher.steps=300", "teacher.ckpt_every=300",
+        "teacher.batch_size=4", "teacher.optim.lr=1e-3", "model.width=0.5", "teacher.warmup_fraction=0.99"])
+    result = train_teacher(cfg, 0, tmp_path / "t0")
+    held_out = open_dataset("synthetic?split=test&n=12&size=64x96")
+    zero = evaluate(held_out, lambda s: classical_flow("zero", s.img1, s.img2), method="zero")["mean"]["epe_all"]
+    trained = evaluate(held_out, FlowPredictor(result.checkpoints[-1]), method="teacher")["mean"]["epe_all"]
+    assert trained < 0.98 * zero, (trained, zero)

@@ -1,0 +1,116 @@
+"""``distillflow ablate``: the paper's main ablation and its photometric ablation, in miniature.
+
+Rows (each trained with the same preset and overrides, the only change being the row's own setting):
+
+| row | what is trained | model evaluated |
+| --- | --- | --- |
+| no occlusion handling | teacher, photometric loss on all pixels, no smoothness | teacher0 |
+| + occlusion handling | teacher with fw-bw occlusion masks, no smoothness | teacher0 |
+| + smoothness | teacher, L1 = Lpho + 0.1·Lsmo (the base teacher) | teacher0 |
+| + model distillation | the ensemble of the base teachers (last 5 checkpoints each) | ensemble |
+| + data distillation | student on the labels of ONE base teacher (5 checkpoints) | student |
+| + both | student on the labels of the ensemble (the full pipeline) | student |
+| photometric brightness / ssim | teacher as '+ smoothness' with another photometric loss | teacher0 |
+
+Every row is an ordinary run directory under ``RUN/ablation/<row>`` (resumable, cached); rows that share a stage
+reuse it (the '+ data distillation' row starts from a copy of the base run's teacher t0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+
+import ray
+
+from orchestrator import actors
+from orchestrator.driver import resolve_config, stage_eval, stage_labels, stage_student, stage_teachers
+from orchestrator.progress import ProgressBoard
+from orchestrator.rundir import RunDirectory
+from tasks.io_atomic import atomic_write_text
+
+COLUMNS = ("epe_all", "epe_noc", "epe_occ")
+
+#: row name → (run folder, extra overrides, stages to run, model to report)
+ROWS = {
+    "no occlusion handling": ("no-occ", ["teacher.occlusion=false", "teacher.smooth_weight=0", "teacher.count=1"],
+                              "teachers", "teacher0"),
+    "+ occlusion handling": ("occ", ["teacher.smooth_weight=0", "teacher.count=1"], "teachers", "teacher0"),
+    "+ smoothness": ("base", [], "teachers", "teacher0"),
+    "+ model distillation": ("base", [], "teachers", "ensemble"),
+    "+ data distillation": ("one-teacher", ["teacher.count=1"], "student", "student"),
+    "+ both": ("base", [], "student", "student"),
+    "photometric: brightness": ("brightness", ["teacher.photometric=brightness", "teacher.count=1"], "teachers",
+                                "teacher0"),
+    "photometric: ssim": ("ssim", ["teacher.photometric=ssim", "teacher.count=1"], "teachers", "teacher0"),
+    "photometric: census": ("base", [], "teachers", "teacher0"),
+}
+
+
+def _row_config(args: argparse.Namespace, overrides: list[str]):
+    ns = argparse.Namespace(**vars(args))
+    ns.overrides = list(args.overrides) + overrides
+    return resolve_config(ns)
+
+
+def run_ablation(args: argparse.Namespace) -> dict:
+    """Train what each row needs (reusing what exists) and collect the metrics table."""
+    root = RunDirectory.resolve_root(args.run_dir or "runs/ablation")
+    board = ProgressBoard(enabled=not args.no_progress)
+    base_cfg = _row_config(args, [])
+    started = actors.init_ray(address=base_cfg.ray.address, num_cpus=base_cfg.ray.num_cpus,
+                              num_gpus=base_cfg.ray.num_gpus)
+    table = []
+    done_runs: dict[tuple[str, str], list] = {}
+    try:
+        for row, (folder, overrides, stages, model) in ROWS.items():
+            cfg = _row_config(args, overrides)
+            run_root = root / folder
+            if folder == "one-teacher" and not (run_root / "teachers" / "t0").exists() and \
+                    (root / "base" / "teachers" / "t0").exists():
+                # the same teacher t0 as the base run (the teacher hash ignores the teacher count)
+                shutil.copytree(root / "base" / "teachers" / "t0", run_root / "teachers" / "t0")
+            run = RunDirectory.open(run_root, cfg, force=args.force)
+            key = (folder, stages)
+            if key not in done_runs:
+                stage_teachers(cfg, run, board)
+                if stages == "student":
+                    stage_labels(cfg, run, board)
+                    stage_student(cfg, run, board)
+                done_runs[key] = stage_eval(cfg, run, board)[0]
+            for result in done_runs[key]:
+                if result["model"] == model:
+                    table.append({"row": row, "dataset": result["dataset"], "model": model,
+                                  **{c: result["mean"].get(c) for c in COLUMNS}})
+    finally:
+        board.close()
+        if started:
+            ray.shutdown()
+    report = {"preset": base_cfg.preset, "rows": table}
+    atomic_write_text(root / "ablation.json", json.dumps(report, indent=2))
+    atomic_write_text(root / "ablation.md", render(report))
+    return report
+
+
+def render(report: dict) -> str:
+    """One Markdown table per dataset: row, EPE-all / noc / occ."""
+    out = [f"# Ablation (preset `{report['preset']}`)", ""]
+    for dataset in dict.fromkeys(r["dataset"] for r in report["rows"]):
+        out += [f"## {dataset}", "", "| row | model | " + " | ".join(COLUMNS) + " |",
+                "|---|---|" + "---|" * len(COLUMNS)]
+        for r in report["rows"]:
+            if r["dataset"] == dataset:
+                cells = ["-" if r[c] is None else f"{r[c]:.3f}" for c in COLUMNS]
+                out.append(f"| {r['row']} | {r['model']} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry of ``distillflow ablate``."""
+    report = run_ablation(args)
+    print(render(report))
+    print(f"written: {RunDirectory.resolve_root(args.run_dir or 'runs/ablation') / 'ablation.md'}", file=sys.stderr)
+    return 0
