@@ -167,6 +167,9 @@ def test_job_submission_runs_the_tiny_preset(tmp_path):
     head = subprocess.Popen(
         [str(bin_dir / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
          "--num-cpus=2", "--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
+         # the session's own Ray holds the default agent ports (52365, ...): give this head free ones
+         f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
+         f"--runtime-env-agent-port={_free_port()}", f"--metrics-export-port={_free_port()}",
          f"--temp-dir={temp}", "--disable-usage-stats"],
         env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     run_dir = tmp_path / "job-run"
@@ -184,9 +187,10 @@ def test_job_submission_runs_the_tiny_preset(tmp_path):
         submit = [str(bin_dir / "ray"), "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
                   str(bin_dir / "distillflow"), "run", "--preset", "tiny", "--run-dir", str(run_dir),
                   "--no-progress"]
-        for _ in range(30):  # the head's job agent comes up a little after its HTTP server
+        deadline = time.time() + 90
+        while True:  # the head's job agent comes up a little after its HTTP server
             done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=300)
-            if "No available agent" not in done.stderr + done.stdout:
+            if "No available agent" not in done.stderr + done.stdout or time.time() > deadline:
                 break
             time.sleep(2)
         assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
