@@ -14,6 +14,7 @@ from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config
+from tasks.errors import DistillFlowError
 from tasks.io_atomic import atomic_write_text
 
 
@@ -27,7 +28,7 @@ def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
         out["teacher0"] = [str(t0[1])]
     try:
         out["ensemble"] = ensemble_members(cfg, run, allow_partial=True)
-    except Exception:  # no finished teacher: nothing to evaluate as an ensemble
+    except DistillFlowError:  # no finished teacher: nothing to evaluate as an ensemble
         pass
     for name, folder in (("student", "student"), ("finetuned", "finetune"), ("semi", "semi")):
         found = ckpt.latest_valid_checkpoint(run.stage_dir(folder))
