@@ -4,13 +4,13 @@ cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the 
 from __future__ import annotations
 
 import json
-import re
 import time
 
 import numpy as np
 import torch
 
 from orchestrator.progress import ProgressBoard
+from orchestrator.report import figure_name
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config
@@ -46,10 +46,6 @@ def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
     return FlowPredictor(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-")[:60]
-
-
 def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
     """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}."""
     from tasks.datasets import open_dataset
@@ -82,11 +78,11 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
                 computed += 1
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
                             "sequences": result["sequences"]})
-        if dataset is not None or not run.path("vis", f"{_slug(spec)}.png").is_file():
+        if dataset is not None or not run.path("vis", figure_name(spec)).is_file():
             dataset = dataset or open_dataset(spec)
             for name, paths in models.items():
                 predictors.setdefault(name, _predictor(name, paths, cfg, device))
-            save_figure(run.path("vis", f"{_slug(spec)}.png"), dataset[0], predictors)
+            save_figure(run.path("vis", figure_name(spec)), dataset[0], predictors)
     return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
 
 

@@ -7,6 +7,11 @@ import re
 COLUMNS = ("epe_all", "epe_noc", "epe_occ", "fl_all", "occ_f1")
 
 
+def figure_name(spec: str) -> str:
+    """File name (in RUN/vis) of a dataset's flow-picture figure."""
+    return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:60] + ".png"
+
+
 def _cell(value) -> str:
     return "-" if value is None else f"{float(value):.3f}"
 
@@ -43,8 +48,7 @@ def render_markdown(report: dict) -> str:
             "Frame 1, ground truth, each model's flow (Middlebury colour wheel, one scale per figure) and the "
             "ensemble's confidence (white = confident).", ""]
     for spec in dict.fromkeys(r["dataset"] for r in report["results"]):
-        slug = re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:60]
-        out.append(f"![{spec}](vis/{slug}.png)")
+        out.append(f"![{spec}](vis/{figure_name(spec)})")
     return "\n".join(out) + "\n"
 
 
