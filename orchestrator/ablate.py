@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 
+import pyarrow.fs as pafs
 import ray
 
 from orchestrator import actors
-from orchestrator.driver import resolve_config, stage_eval, stage_labels, stage_student, stage_teachers
+from orchestrator.driver import (collect_teachers, launch_teachers, resolve_config, stage_eval, stage_labels,
+                                 stage_student, stage_teachers)
 from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
-from tasks.io_atomic import atomic_write_text
+from tasks.storage import RunFS
 
 COLUMNS = ("epe_all", "epe_noc", "epe_occ")
 
@@ -56,31 +57,42 @@ def _row_config(args: argparse.Namespace, overrides: list[str]):
 
 
 def run_ablation(args: argparse.Namespace) -> dict:
-    """Train what each row needs (reusing what exists) and collect the metrics table."""
-    root = RunDirectory.resolve_root(args.run_dir or "runs/ablation")
+    """Train what each row needs (reusing what exists) and collect the metrics table.
+
+    The teachers of every row train at once (Ray runs as many as there are CPUs and queues the rest); then the
+    '+ data distillation' run gets a copy of the base teacher t0, the student rows label and train, and every run is
+    evaluated.
+    """
+    root = RunFS.open(RunDirectory.resolve_root(args.run_dir or "runs/ablation"))
     board = ProgressBoard(enabled=not args.no_progress)
     base_cfg = _row_config(args, [])
     started = actors.init_ray(address=base_cfg.ray.address, num_cpus=base_cfg.ray.num_cpus,
                               num_gpus=base_cfg.ray.num_gpus)
     table = []
-    done_runs: dict[tuple[str, str], list] = {}
-    try:
-        for row, (folder, overrides, stages, model) in ROWS.items():
+    runs: dict[str, tuple] = {}
+    for folder, overrides, _, _ in ROWS.values():
+        if folder not in runs:
             cfg = _row_config(args, overrides)
-            run_root = root / folder
-            if folder == "one-teacher" and not (run_root / "teachers" / "t0").exists() and \
-                    (root / "base" / "teachers" / "t0").exists():
-                # the same teacher t0 as the base run (the teacher hash ignores the teacher count)
-                shutil.copytree(root / "base" / "teachers" / "t0", run_root / "teachers" / "t0")
-            run = RunDirectory.open(run_root, cfg, force=args.force)
-            key = (folder, stages)
-            if key not in done_runs:
-                stage_teachers(cfg, run, board)
+            runs[folder] = (cfg, RunDirectory.open(root.join(folder), cfg, force=args.force))
+    try:
+        collect_teachers(board, [(f"{folder}/", launch_teachers(cfg, run, board, label=f"{folder}/"))
+                                 for folder, (cfg, run) in runs.items() if folder != "one-teacher"])
+        base_t0, own_t0 = root.join("base", "teachers", "t0"), root.join("one-teacher", "teachers", "t0")
+        if not root.exists(own_t0):
+            # the same teacher t0 as the base run (the teacher hash ignores the teacher count)
+            root.makedirs(own_t0)
+            pafs.copy_files(root.fs_path(base_t0), root.fs_path(own_t0),
+                            source_filesystem=root.filesystem, destination_filesystem=root.filesystem)
+        results: dict[tuple[str, str], list] = {}
+        for row, (folder, _, stages, model) in ROWS.items():
+            cfg, run = runs[folder]
+            if (folder, stages) not in results:
+                stage_teachers(cfg, run, board)  # reused (or resumed, for the copied t0)
                 if stages == "student":
                     stage_labels(cfg, run, board)
                     stage_student(cfg, run, board)
-                done_runs[key] = stage_eval(cfg, run, board)[0]
-            for result in done_runs[key]:
+                results[folder, stages] = stage_eval(cfg, run, board)[0]
+            for result in results[folder, stages]:
                 if result["model"] == model:
                     table.append({"row": row, "dataset": result["dataset"], "model": model,
                                   **{c: result["mean"].get(c) for c in COLUMNS}})
@@ -89,8 +101,9 @@ def run_ablation(args: argparse.Namespace) -> dict:
         if started:
             ray.shutdown()
     report = {"preset": base_cfg.preset, "rows": table}
-    atomic_write_text(root / "ablation.json", json.dumps(report, indent=2))
-    atomic_write_text(root / "ablation.md", render(report))
+    root.write_text_atomic("ablation.json", json.dumps(report, indent=2))
+    root.write_text_atomic("ablation.md", render(report))
+    report["written"] = root.join("ablation.md")
     return report
 
 
@@ -112,5 +125,5 @@ def main(args: argparse.Namespace) -> int:
     """Entry of ``distillflow ablate``."""
     report = run_ablation(args)
     print(render(report))
-    print(f"written: {RunDirectory.resolve_root(args.run_dir or 'runs/ablation') / 'ablation.md'}", file=sys.stderr)
+    print(f"written: {report['written']}", file=sys.stderr)
     return 0

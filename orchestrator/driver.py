@@ -18,7 +18,6 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import ray
 
@@ -28,6 +27,7 @@ from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
 from tasks.errors import ConfigError, DataError, DistillFlowError
+from tasks.storage import split_location
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
 
@@ -90,6 +90,10 @@ def check_inputs(cfg: Config, command: str) -> None:
         specs += cfg.finetune.data
     for spec in dict.fromkeys(specs):
         check_dataset(spec)
+    init = cfg.teacher.init_checkpoint
+    if init and command in ("run", "teachers") and not ckpt.verify_checkpoint(init):
+        raise ConfigError(f"teacher.init_checkpoint = {init}: no such checkpoint, or it fails its sha256 check "
+                          f"(its .sha256 sidecar must sit beside it); give a ckpt-*.pt of a finished run")
 
 
 def run_pipeline(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
@@ -129,7 +133,7 @@ def _recomputed(stages: dict) -> list[str]:
 # ---------------------------------------------------------------------------------------------------------------
 # Stage 1: the teachers, N TeacherActors in parallel
 
-def _stage_status(out_dir: Path, expected_hash: str, *, warn=None) -> str:
+def _stage_status(out_dir: str, expected_hash: str, *, warn=None) -> str:
     """'reused' (finished with this config and its final checkpoint intact), 'resume' (has checkpoints), or 'new'.
 
     A finished stage whose final checkpoint fails its sha256 check is not reused with an older one: it resumes from
@@ -146,54 +150,88 @@ def _stage_status(out_dir: Path, expected_hash: str, *, warn=None) -> str:
 
 
 def _follow(board: ProgressBoard, running: dict, refs: dict) -> dict:
-    """Wait for the actors' ``train`` calls, feeding the progress bars; returns {name: result dict}."""
-    results = {}
+    """Wait for the actors' ``train`` calls, feeding the progress bars; returns {name: result dict}.
+
+    An actor is killed as soon as its call returns, so its CPUs go to actors still waiting for resources (more
+    actors than CPUs queue in Ray and start one after another). Each actor has at most one progress probe in flight:
+    one that is still being scheduled (or restarting after a crash) is simply not shown yet.
+    """
+    results, probes = {}, {}
     pending = {ref: name for name, ref in refs.items()}
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
-        for name, actor in running.items():
-            if name in results:
-                continue
-            try:
-                p = ray.get(actor.progress.remote(), timeout=5)
-                for w in ray.get(actor.take_warnings.remote(), timeout=5):
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            for name, actor in running.items():
+                if name not in results and name not in probes:
+                    probes[name] = actor.progress.remote()
+            ready, _ = ray.wait(list(probes.values()), num_returns=len(probes), timeout=0.2)
+            for name, ref in list(probes.items()):
+                if ref not in ready:
+                    continue
+                del probes[name]
+                try:
+                    p = ray.get(ref)
+                    warnings = ray.get(running[name].take_warnings.remote(), timeout=5)
+                except (ray.exceptions.GetTimeoutError, ray.exceptions.RayActorError):
+                    continue  # restarting after a crash: it resumes from its checkpoint
+                for w in warnings:
                     board.warn(f"{name}: {w}")
-            except (ray.exceptions.GetTimeoutError, ray.exceptions.RayActorError):
-                p = None  # restarting after a crash: it resumes from its checkpoint
-            if p:
-                board.update(name, p)
-        for ref in done:
-            name = pending.pop(ref)
-            results[name] = ray.get(ref)
-            board.finish(name)
+                if p:
+                    board.update(name, p)
+            for ref in done:
+                name = pending.pop(ref)
+                results[name] = ray.get(ref)
+                probes.pop(name, None)
+                actors.kill([running[name]])
+                board.finish(name)
+    finally:
+        actors.kill(running.values())
     return results
 
 
-def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
-    """Train the missing or unfinished teachers in parallel; finished ones are reused."""
+def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, label: str = "") -> tuple:
+    """Start a TeacherActor for every missing or unfinished teacher (finished ones are reused).
+
+    Returns ``(info, running, refs)`` for :func:`collect_teachers`; ``label`` prefixes the names (several run
+    directories training at once, as in ``distillflow ablate``).
+    """
     expected = config_hash(cfg, section="teacher")
     info, running, refs = {}, {}, {}
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)
         run.retire_if_stale(out, expected)
-        status = _stage_status(out, expected, warn=lambda m, i=i: board.warn(f"t{i}: {m}"))
+        status = _stage_status(out, expected, warn=lambda m, i=i: board.warn(f"{label}t{i}: {m}"))
         if status == "reused":
             info[f"t{i}"] = {"status": "reused", "steps": cfg.teacher.steps}
             continue
         actor = actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
-                                            name=None).remote(to_dict(cfg), i, str(out))
-        running[f"t{i}"] = actor
-        refs[f"t{i}"] = actor.train.remote()
-        board.add(f"t{i}", total=cfg.teacher.steps, desc=f"teacher t{i}")
+                                            name=None).remote(to_dict(cfg), i, out)
+        running[f"{label}t{i}"] = actor
+        refs[f"{label}t{i}"] = actor.train.remote()
+        board.add(f"{label}t{i}", total=cfg.teacher.steps, desc=f"teacher {label}t{i}")
         info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained"}
-    try:
-        for name, result in _follow(board, running, refs).items():
-            info[name].update(steps=result["step"], wall_s=round(result["wall_s"], 2),
-                              resumed_from=result["resumed_from"], last_loss=result["last_loss"],
-                              skipped_steps=result["skipped_steps"])
-    finally:
-        actors.kill(running.values())
-    return info
+    return info, running, refs
+
+
+def collect_teachers(board: ProgressBoard, launched: list[tuple[str, tuple]]) -> None:
+    """Follow the teachers of one or more :func:`launch_teachers` calls to the end, filling in their info."""
+    running, refs, where = {}, {}, {}
+    for label, (info, r, f) in launched:
+        running.update(r)
+        refs.update(f)
+        where.update({name: (info, name[len(label):]) for name in r})
+    for name, result in _follow(board, running, refs).items():
+        info, key = where[name]
+        info[key].update(steps=result["step"], wall_s=round(result["wall_s"], 2),
+                         resumed_from=result["resumed_from"], last_loss=result["last_loss"],
+                         skipped_steps=result["skipped_steps"])
+
+
+def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
+    """Train the missing or unfinished teachers in parallel; finished ones are reused."""
+    launched = launch_teachers(cfg, run, board)
+    collect_teachers(board, [("", launched)])
+    return launched[0]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -234,7 +272,7 @@ def stage_labels(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_
     return label_with(cfg, run, board, members=members, folder=run.path("labels"), desc="pseudo-labels")
 
 
-def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members: list[str], folder: Path,
+def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members: list[str], folder: str,
                desc: str) -> dict:
     """Write the shards under ``folder`` that are missing, corrupt, or made by another ensemble; keep the rest."""
     from tasks.labeling import plan_shards
@@ -247,16 +285,16 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
     metadata = {"distillflow.ensemble_fingerprint": fingerprint,
                 "distillflow.config_hash": config_hash(cfg, section="labels"),
                 "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
-                "distillflow.members": json.dumps([Path(m).parent.name + "/" + Path(m).name for m in members]),
+                "distillflow.members": json.dumps([_member_name(m) for m in members]),
                 "distillflow.format": "1"}
     old = {s["name"]: s for s in manifest.get("shards", [])} if manifest.get("fingerprint") == fingerprint else {}
     shards, todo = [], []
     for k, items in enumerate(plan):
         name = f"part-{k:05d}.parquet"
-        path = folder / name
+        path = run.child(folder, name)
         prev = old.get(name)
-        if prev and prev.get("status") == "done" and prev.get("items") == items and path.is_file():
-            problems = validate_shard(str(path), expected_sha256=prev.get("sha256"),
+        if prev and prev.get("status") == "done" and prev.get("items") == items and run.is_file(path):
+            problems = validate_shard(path, expected_sha256=prev.get("sha256"),
                                       expected_fingerprint=fingerprint)
             if not problems:
                 shards.append(prev)
@@ -278,7 +316,8 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
             while queue and len(in_flight) < cfg.labels.max_in_flight:
                 k = queue.pop(0)
                 task = actors.label_shard_task.options(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
-                ref = task.remote(cfg_dict, members, shards[k]["items"], str(folder / shards[k]["name"]), metadata)
+                out_path = run.child(folder, shards[k]["name"])
+                ref = task.remote(cfg_dict, members, shards[k]["items"], out_path, metadata)
                 in_flight[ref] = k
             done, _ = ray.wait(list(in_flight), num_returns=1)
             for ref in done:
@@ -315,7 +354,7 @@ def _invalid_shards(run: RunDirectory, manifest: dict) -> list[str]:
     bad = []
     for s in manifest.get("shards", []):
         path = run.path("labels", s["name"])
-        problems = validate_shard(str(path), expected_sha256=s.get("sha256"),
+        problems = validate_shard(path, expected_sha256=s.get("sha256"),
                                   expected_fingerprint=manifest.get("fingerprint"))
         if problems:
             bad.append(f"{path} ({'; '.join(problems)})")
@@ -349,13 +388,19 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
             raise DataError(f"pseudo-label shards still fail their check after relabelling: {'; '.join(bad)}; "
                             f"check the disk, delete {run.path('labels')} and rerun `distillflow run`")
     init = run.final_checkpoint(run.teacher_dir(_init_teacher(cfg)))
-    shard_paths = [str(run.path("labels", s["name"])) for s in manifest["shards"]]
+    shard_paths = [run.path("labels", s["name"]) for s in manifest["shards"]]
     shard_sha256 = [s["sha256"] for s in manifest["shards"]]
-    result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, str(out),
+    result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, out,
                              expected, None, shard_sha256)
     return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
+
+
+def _member_name(location: str) -> str:
+    """``t0/ckpt-000100.pt`` for a member checkpoint (its teacher folder and file name; path or URI)."""
+    folder, name = split_location(location)
+    return split_location(folder)[1] + "/" + name
 
 
 def _init_teacher(cfg: Config) -> int:
@@ -382,7 +427,7 @@ def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
                                 desc="self-annotation")
             info["self_annotation"] = labels
             manifest = run.read_manifest(run.path("semi", "labels"))
-            self_annotated = [str(run.path("semi", "labels", s["name"])) for s in manifest["shards"]]
+            self_annotated = [run.path("semi", "labels", s["name"]) for s in manifest["shards"]]
             expected += ":" + labels["fingerprint"][:16]
         run.retire_if_stale(out, expected)
         status = _stage_status(out, expected, warn=lambda m, name=name: board.warn(f"{name}: {m}"))
@@ -390,7 +435,7 @@ def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
             info[name] = {"status": "reused"}
         else:
             steps = cfg.finetune.steps if name == "finetune" else cfg.finetune.semi_steps
-            result = _train_in_actor(cfg, board, name, steps, "finetune", init, str(out), self_annotated, expected)
+            result = _train_in_actor(cfg, board, name, steps, "finetune", init, out, self_annotated, expected)
             info[name] = {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
                           "wall_s": round(result["wall_s"], 2), "last_loss": result["last_loss"]}
         init = run.final_checkpoint(out)

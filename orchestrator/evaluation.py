@@ -15,7 +15,6 @@ from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config
 from tasks.errors import DistillFlowError
-from tasks.io_atomic import atomic_write_text
 
 
 def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
@@ -56,7 +55,7 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
     torch.set_num_threads(max(1, cfg.ray.num_cpus))
     device = choose_device(cfg.device)
     cache_path = run.path("eval", "cache.json")
-    cache = json.loads(cache_path.read_text(encoding="utf-8")) if cache_path.is_file() else {}
+    cache = run.read_json(cache_path) or {}
     models = _models(cfg, run)
     results, computed, reused = [], 0, 0
     predictors: dict = {}
@@ -74,21 +73,21 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
                 result = evaluate(dataset, predictors[name], method=name)
                 result["wall_s"] = round(time.perf_counter() - t0, 2)
                 cache[key] = result
-                atomic_write_text(cache_path, json.dumps(cache))
+                run.write_text(cache_path, json.dumps(cache))
                 computed += 1
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
                             "sequences": result["sequences"]})
-        if dataset is not None or not run.path("vis", figure_name(spec)).is_file():
+        if dataset is not None or not run.is_file(run.path("vis", figure_name(spec))):
             dataset = dataset or open_dataset(spec)
             for name, paths in models.items():
                 predictors.setdefault(name, _predictor(name, paths, cfg, device))
-            save_figure(run.path("vis", figure_name(spec)), dataset[0], predictors)
+            run.write_bytes(run.path("vis", figure_name(spec)), figure_png(dataset[0], predictors))
     return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
 
 
-def save_figure(path, sample, predictors: dict) -> None:
-    """Input, GT, each model's flow and the ensemble's confidence, side by side (Middlebury colour wheel)."""
-    from tasks.flow_io import write_image
+def figure_png(sample, predictors: dict) -> bytes:
+    """PNG of frame 1, GT, each model's flow and the ensemble's confidence, side by side (Middlebury colour wheel)."""
+    from tasks.flow_io import encode_image
     from tasks.flow_vis import flow_to_color, labelled_grid
 
     max_flow = None
@@ -110,4 +109,4 @@ def save_figure(path, sample, predictors: dict) -> None:
     if confidence is not None:
         panels.append(("confidence", np.repeat(confidence[..., None], 3, axis=2)))
     grid = labelled_grid(panels, columns=min(4, len(panels)))
-    write_image(str(path), grid.astype(np.float32) / 255.0)
+    return encode_image(grid.astype(np.uint8), ".png")

@@ -9,7 +9,9 @@ RUN/student/ RUN/finetune/ RUN/semi/
 RUN/eval/cache.json        evaluation results per (model fingerprint, dataset)
 RUN/report.json  RUN/report.md  RUN/vis/*.png
 ```
-Every write is temp file + rename (tasks.io_atomic); readers skip temp files.
+The root is a local path or any URI ``pyarrow.fs`` understands (``s3://bucket/run``, ``gs://...``): every file goes
+through :class:`tasks.storage.RunFS`. Locally every write is temp file + rename (tasks.io_atomic) and readers skip
+temp files; on an object store every object is one complete upload (no rename exists there).
 """
 
 from __future__ import annotations
@@ -20,113 +22,159 @@ import shutil
 import time
 from pathlib import Path
 
+import pyarrow.fs as pafs
+
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, dump_yaml
 from tasks.errors import CheckpointError, ConfigError
-from tasks.io_atomic import atomic_write_text, is_temp_name
+from tasks.io_atomic import is_temp_name
+from tasks.storage import RunFS, StorageNotFoundError, split_location
 
 
 class RunDirectory:
-    """A local run directory bound to one config (refused for another config unless ``force``)."""
+    """A run directory (a local path or any URI :mod:`tasks.storage` opens) bound to one config (refused for
+    another config unless ``force``). Locations it hands out are OS paths for a local root and URIs otherwise, so
+    they can be passed to actors on other machines as they are."""
 
-    def __init__(self, root: Path, cfg: Config, *, force: bool = False):
-        self.root, self.cfg, self.force = root, cfg, force
+    def __init__(self, root: str | os.PathLike | RunFS, cfg: Config, *, force: bool = False):
+        self.fs = root if isinstance(root, RunFS) else RunFS.open(self.resolve_root(root))
+        self.root, self.cfg, self.force = self.fs.location, cfg, force
 
     @classmethod
     def open(cls, root: str | os.PathLike, cfg: Config, *, force: bool = False) -> "RunDirectory":
         """Create or reopen ``root``; a directory made with another config is refused unless ``force``."""
-        path = cls.resolve_root(root)
-        if path.exists() and not path.is_dir():
-            raise ConfigError(f"run directory {path} exists and is not a directory; choose another --run-dir")
-        path.mkdir(parents=True, exist_ok=True)
-        run = cls(path, cfg, force=force)
+        run = cls(root, cfg, force=force)
+        if run.fs.is_local:
+            path = Path(run.fs.local_path())
+            if path.exists() and not path.is_dir():
+                raise ConfigError(f"run directory {path} exists and is not a directory; choose another --run-dir")
+        try:
+            run.fs.makedirs()
+        except OSError as err:
+            raise ConfigError(f"cannot create run directory {run.root}: {err}; check the path (and for a bucket, "
+                              f"that it exists and your credentials may write to it)") from err
         run._bind_config()
         return run
 
     @staticmethod
-    def resolve_root(root: str | os.PathLike) -> Path:
-        """The absolute local path of a run directory given as a path or a ``file://`` URI."""
-        text = str(root)
-        if "://" in text and not text.startswith("file://"):
-            raise ConfigError(
-                f"run directory {text}: this version trains into a local (or mounted) directory only; mount the "
-                f"bucket (e.g. s3fs, gcsfuse) or give a shared filesystem path")
-        return Path(text[len("file://"):] if text.startswith("file://") else text).expanduser().resolve()
+    def resolve_root(root: str | os.PathLike) -> str:
+        """The location of a run directory: an absolute local path, or the URI as given (``s3://b/run``)."""
+        text = os.fspath(root)
+        if text.startswith("file://"):
+            text = text[len("file://"):]
+        if "://" in text:
+            return text
+        return str(Path(text).expanduser().resolve())
 
     def _bind_config(self) -> None:
         new_hash = config_hash(self.cfg)
-        hash_file = self.root / "config.hash"
-        if hash_file.is_file():
-            old_hash = hash_file.read_text(encoding="utf-8").strip()
+        if self.fs.is_file("config.hash"):
+            old_hash = self.fs.read_text("config.hash").strip()
             if old_hash != new_hash and not self.force:
                 raise ConfigError(
                     f"run directory {self.root} was made with another config (hash {old_hash}, this one is "
-                    f"{new_hash}; see {self.root / 'config.yaml'}). Use the same preset/config/overrides to "
+                    f"{new_hash}; see {self.path('config.yaml')}). Use the same preset/config/overrides to "
                     f"continue it, choose a new --run-dir, or pass --force to reuse it (stages whose settings "
                     f"changed are retrained; their old folders are kept as *.stale-<time>)")
-        atomic_write_text(self.root / "config.yaml", dump_yaml(self.cfg))
-        atomic_write_text(hash_file, new_hash + "\n")
+        self.fs.write_text_atomic("config.yaml", dump_yaml(self.cfg))
+        self.fs.write_text_atomic("config.hash", new_hash + "\n")
 
     # -- paths ----------------------------------------------------------------------------------------------
-    def path(self, *parts: str) -> Path:
-        """A path inside the run directory."""
-        return self.root.joinpath(*parts)
+    def path(self, *parts: str) -> str:
+        """The location of ``parts`` inside the run directory."""
+        return self.fs.join(*parts)
 
-    def teacher_dir(self, index: int) -> Path:
+    def teacher_dir(self, index: int) -> str:
         return self.path("teachers", f"t{index}")
 
-    def stage_dir(self, name: str) -> Path:
+    def stage_dir(self, name: str) -> str:
         return self.path(name)
 
-    def final_checkpoint(self, folder: Path) -> str:
+    def child(self, folder: str | os.PathLike, *parts: str) -> str:
+        """The location of ``parts`` inside ``folder`` (a location this run directory handed out)."""
+        return self.fs.sub_at(self.fs.resolve(folder)).join(*parts)
+
+    def is_file(self, location: str | os.PathLike) -> bool:
+        return self.fs.is_file(location)
+
+    def read_json(self, location: str | os.PathLike) -> dict | None:
+        """A JSON file of the run directory, or None when it is absent or damaged."""
+        try:
+            return json.loads(self.fs.read_text(location))
+        except (StorageNotFoundError, OSError, ValueError):
+            return None
+
+    def write_text(self, location: str | os.PathLike, text: str) -> None:
+        self.fs.write_text_atomic(location, text)
+
+    def write_bytes(self, location: str | os.PathLike, data: bytes) -> None:
+        self.fs.write_bytes_atomic(location, data)
+
+    def final_checkpoint(self, folder: str) -> str:
         """The newest valid checkpoint of a stage folder (a corrupt newer one is skipped with a warning)."""
-        found = ckpt.latest_valid_checkpoint(folder)
+        found = ckpt.latest_valid_checkpoint(self.fs.sub_at(self.fs.resolve(folder)))
         if found is None:
             raise CheckpointError(f"no valid checkpoint in {folder}; run the stage that writes it first")
         return str(found[1])
 
     # -- stale stages -----------------------------------------------------------------------------------------
-    def retire_if_stale(self, folder: Path, expected_hash: str) -> None:
+    def retire_if_stale(self, folder: str | os.PathLike, expected_hash: str) -> None:
         """Move a stage folder trained with another config (or other inputs) aside, so it is retrained from
         scratch and nothing is lost."""
         from tasks.train import read_state
 
+        folder = self.fs.resolve(folder)
         state = read_state(folder)
         if state is None or state.get("config_hash") in (None, expected_hash):
             return
-        stale = folder.with_name(f"{folder.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
-        os.replace(folder, stale)
+        parent, name = split_location(folder)
+        stale = self.fs.resolve(f"{parent}/{name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+        if self.fs.is_local:
+            os.replace(self.fs.local_path(folder), self.fs.local_path(stale))
+        else:
+            # object stores have no folder rename: copy every object, then delete the originals
+            src, dst = self.fs.fs_path(folder), self.fs.fs_path(stale)
+            infos = self.fs.filesystem.get_file_info(pafs.FileSelector(src, recursive=True))
+            files = [i.path for i in infos if i.type == pafs.FileType.File]
+            for f in files:
+                target = dst + f[len(src):]
+                self.fs.filesystem.create_dir(target.rpartition("/")[0], recursive=True)
+                self.fs.filesystem.copy_file(f, target)
+            for f in files:
+                self.fs.filesystem.delete_file(f)
 
     # -- label manifests ------------------------------------------------------------------------------------
-    def read_manifest(self, folder: Path) -> dict:
-        path = folder / "manifest.json"
-        if not path.is_file():
-            return {}
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except ValueError:
-            return {}  # a damaged manifest: every shard is revalidated / recomputed
+    def read_manifest(self, folder: str | os.PathLike) -> dict:
+        """A label folder's manifest.json ({} when absent or damaged: every shard is then revalidated)."""
+        return self.read_json(self.child(folder, "manifest.json")) or {}
 
-    def write_manifest(self, folder: Path, manifest: dict) -> None:
-        atomic_write_text(folder / "manifest.json", json.dumps(manifest, indent=1))
+    def write_manifest(self, folder: str | os.PathLike, manifest: dict) -> None:
+        self.fs.write_text_atomic(self.child(folder, "manifest.json"), json.dumps(manifest, indent=1))
 
-    def remove_stale_shards(self, folder: Path, *, keep: set[str]) -> None:
+    def remove_stale_shards(self, folder: str | os.PathLike, *, keep: set[str]) -> None:
         """Delete shards outside the plan and temp files left by a killed writer."""
-        if not folder.is_dir():
+        folder = self.fs.resolve(folder)
+        if self.fs.is_local:
+            local = Path(self.fs.local_path(folder))
+            if not local.is_dir():
+                return
+            for entry in local.iterdir():
+                if is_temp_name(entry.name) or (entry.suffix == ".parquet" and entry.name not in keep):
+                    if entry.is_dir():
+                        shutil.rmtree(entry, ignore_errors=True)
+                    else:
+                        entry.unlink(missing_ok=True)
             return
-        for entry in folder.iterdir():
-            if is_temp_name(entry.name) or (entry.suffix == ".parquet" and entry.name not in keep):
-                if entry.is_dir():
-                    shutil.rmtree(entry, ignore_errors=True)
-                else:
-                    entry.unlink(missing_ok=True)
+        for name in self.fs.listdir(folder):  # object stores: no temp names exist there
+            if name.endswith(".parquet") and name not in keep:
+                self.fs.delete(self.child(folder, name))
 
     # -- report ------------------------------------------------------------------------------------------------
     def write_report(self, report: dict) -> None:
         from orchestrator.report import render_markdown
 
-        atomic_write_text(self.path("report.json"), json.dumps(report, indent=2))
-        atomic_write_text(self.path("report.md"), render_markdown(report))
+        self.write_text("report.json", json.dumps(report, indent=2))
+        self.write_text("report.md", render_markdown(report))
 
     @staticmethod
     def format_results(report: dict) -> str:

@@ -133,7 +133,7 @@ def write_kitti_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarra
     encoded = np.clip(np.rint(finite * KITTI_SCALE + KITTI_OFFSET), 0, 65535).astype(np.uint16)
     encoded[~valid] = int(KITTI_OFFSET)
     bgr = np.stack([valid.astype(np.uint16), encoded[..., 1], encoded[..., 0]], axis=-1)
-    _write_encoded(path, bgr, ".png")
+    atomic_write_bytes(path, _encode(bgr, ".png", where=str(path)))
 
 
 # ---------------------------------------------------------------- PFM
@@ -232,6 +232,12 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
 
 def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write an RGB (H×W×3) or grey (H×W) image; float is taken as [0, 1], uint8/uint16 as is. Format from suffix."""
+    suffix = Path(path).suffix.lower() or ".png"
+    atomic_write_bytes(path, encode_image(image, suffix, where=str(path)))
+
+
+def encode_image(image: np.ndarray, suffix: str = ".png", *, where: str = "an image") -> bytes:
+    """The file bytes of :func:`write_image`'s image in the format of ``suffix`` (for writes through a RunFS)."""
     img = np.asarray(image)
     if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3)):
         raise ValueError(f"image must be H×W or H×W×3, got shape {img.shape}")
@@ -243,19 +249,18 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
         raise ValueError(f"image dtype must be float, bool, uint8 or uint16, got {img.dtype}")
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    suffix = Path(path).suffix.lower() or ".png"
-    _write_encoded(path, img, suffix)
+    return _encode(img, suffix, where=where)
 
 
-def _write_encoded(path: str | os.PathLike, img: np.ndarray, suffix: str) -> None:
-    """Encode ``img`` (cv2 channel order) with the codec for ``suffix`` and write it atomically."""
+def _encode(img: np.ndarray, suffix: str, *, where: str) -> bytes:
+    """Encode ``img`` (cv2 channel order) with the codec for ``suffix``."""
     try:
         ok, buf = cv2.imencode(suffix, img)
     except cv2.error:
         ok = False
     if not ok:
-        raise DataError(f"cannot encode an image as {suffix!r} for {path} (use .png, .jpg, .ppm, .bmp or .tif)")
-    atomic_write_bytes(path, buf.tobytes())
+        raise DataError(f"cannot encode an image as {suffix!r} for {where} (use .png, .jpg, .ppm, .bmp or .tif)")
+    return buf.tobytes()
 
 
 # ---------------------------------------------------------------- sizes from file headers (no decoding)

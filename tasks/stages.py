@@ -21,7 +21,7 @@ from tasks import losses
 from tasks.batching import ConcatPairs, collate, item_rng, sample_indices
 from tasks.config import Config, StageConfig, TransformConfig, config_hash
 from tasks.datasets import open_dataset
-from tasks.errors import DataError
+from tasks.errors import ConfigError, DataError
 from tasks.occlusion import fb_occlusion
 from tasks.train import (Progress, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
                          resize_to_at_least, seed_everything, train)
@@ -81,6 +81,20 @@ def _scalars(terms: dict) -> dict:
     return {k: float(v) for k, v in terms.items() if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
 
 
+def load_init_weights(cfg: Config, path: str | Path) -> dict:
+    """The model weights of a verified checkpoint to start a stage from; its network must be the config's."""
+    from tasks.checkpoint import load_model_weights
+
+    state, extra = load_model_weights(path)
+    want = (cfg.model.arch, float(cfg.model.width))
+    got = (extra.get("arch", want[0]), float(extra.get("width", want[1])))
+    if got != want:
+        raise ConfigError(f"checkpoint {path} holds a {got[0]} of width {got[1]:g}, this config trains a {want[0]} "
+                          f"of width {want[1]:g}; set model.arch / model.width to the checkpoint's, or start from "
+                          f"another checkpoint")
+    return state
+
+
 def train_teacher(cfg: Config, index: int, out_dir: str | Path, *,
                   on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
                   warn: Callable[[str], None] | None = None) -> TrainResult:
@@ -91,9 +105,10 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *,
     data = open_training_data(cfg.train_data)
     objective = TeacherObjective(cfg, data, seed=seed)
     extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": config_hash(cfg, section="teacher"),
-             "teacher": index, "seed": seed}
+             "teacher": index, "seed": seed, "init_from": cfg.teacher.init_checkpoint}
+    init_state = load_init_weights(cfg, cfg.teacher.init_checkpoint) if cfg.teacher.init_checkpoint else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
-                 extra=extra, on_progress=on_progress, stop_after=stop_after, warn=warn)
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -259,12 +274,10 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
 
     ``shard_sha256`` (the label manifest's hashes): every shard read is checked against it (DataError if changed).
     """
-    from tasks.checkpoint import load_model_weights
-
     seed = cfg.seed * 1000 + 500
     seed_everything(seed)
     model = build_stage_model(cfg)
-    init_state = load_model_weights(init_checkpoint)[0] if init_checkpoint else None
+    init_state = load_init_weights(cfg, init_checkpoint) if init_checkpoint else None
     objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed, sha256=shard_sha256), seed=seed)
     extra = {"arch": cfg.model.arch, "width": cfg.model.width,
              "config_hash": stage_hash or config_hash(cfg, section="student"),
@@ -328,12 +341,10 @@ def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path
                    on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
                    warn: Callable[[str], None] | None = None) -> TrainResult:
     """Supervised fine-tuning on ``cfg.finetune.data`` (plus self-annotated shards for the semi-supervised stage)."""
-    from tasks.checkpoint import load_model_weights
-
     seed = cfg.seed * 1000 + (700 if self_annotated else 600)
     seed_everything(seed)
     model = build_stage_model(cfg)
-    init_state = load_model_weights(init_checkpoint)[0]
+    init_state = load_init_weights(cfg, init_checkpoint)
     stream = ShardStream(self_annotated, seed=seed) if self_annotated else None
     objective = SupervisedObjective(cfg.finetune, open_training_data(cfg.finetune.data), seed=seed,
                                     self_annotated=stream)

@@ -24,7 +24,7 @@ from tasks import checkpoint as ckpt
 from tasks.batching import Prefetcher, collate
 from tasks.config import Config, OptimConfig, StageConfig
 from tasks.errors import CheckpointError, NumericalError
-from tasks.io_atomic import atomic_write_text
+from tasks.storage import split_location
 
 #: how images enter the network: unsupervised stages use [0, 1]; supervised fine-tuning standardises per channel
 INPUT_NORMS = ("unit", "standardize")
@@ -128,28 +128,37 @@ def _params_finite(model: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
 
-def _write_state(out_dir: Path, state: dict) -> None:
-    atomic_write_text(out_dir / "state.json", json.dumps(state, indent=2, sort_keys=True))
+def _stage_fs(out_dir) -> "RunFS":
+    """The stage folder as a RunFS (a local path, or any URI of :mod:`tasks.storage`)."""
+    from tasks.storage import RunFS
+
+    return RunFS.open(out_dir)
 
 
-def _remove_temp_files(out_dir: Path) -> None:
+def _write_state(fs, state: dict) -> None:
+    fs.write_text_atomic("state.json", json.dumps(state, indent=2, sort_keys=True))
+
+
+def _remove_temp_files(fs) -> None:
     """Delete the temp files of atomic writes a killed process left in a stage folder (one trainer owns a folder;
     readers never look at temp names, so this only frees the space)."""
     from tasks.io_atomic import is_temp_name
 
-    for entry in out_dir.iterdir():
-        if is_temp_name(entry.name) and entry.is_file():
-            entry.unlink(missing_ok=True)
+    local = fs.local_path()
+    if local is not None:
+        for entry in Path(local).iterdir():
+            if is_temp_name(entry.name) and entry.is_file():
+                entry.unlink(missing_ok=True)
+    # object stores have no temp names: their objects appear only once fully uploaded (tasks.storage)
 
 
-def read_state(out_dir: str | Path) -> dict | None:
-    """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent."""
-    path = Path(out_dir) / "state.json"
-    if not path.is_file():
-        return None
+def read_state(out_dir) -> dict | None:
+    """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent or unreadable."""
+    from tasks.storage import StorageNotFoundError
+
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        return json.loads(_stage_fs(out_dir).read_text("state.json"))
+    except (StorageNotFoundError, OSError, ValueError):
         return None
 
 
@@ -165,15 +174,16 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     stored in every checkpoint: arch, width, config hash, input normalisation.
     """
     t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _remove_temp_files(out_dir)
+    fs = _stage_fs(out_dir)
+    out_dir = fs.location
+    fs.makedirs()
+    _remove_temp_files(fs)
     model.to(device)
     optimizer = make_optimizer(model, stage.optim)
     scheduler = make_scheduler(optimizer, stage.optim)
     extra = dict(extra, stage=objective.name, input_norm=objective.input_norm)
 
-    found = ckpt.latest_valid_checkpoint(out_dir, warn=warn)
+    found = ckpt.latest_valid_checkpoint(fs, warn=warn)
     resumed_from = None
     if found is not None:
         step0, path, state = found
@@ -188,10 +198,10 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
         if init_state is not None:
             model.load_state_dict(init_state)
         start = 0
-    checkpoints = [str(p) for _, p in ckpt.list_checkpoints(out_dir)]
+    checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
     total = stage.steps
     stop = total if stop_after is None else min(total, start + stop_after)
-    _write_state(out_dir, {"step": start, "steps": total, "finished": start >= total,
+    _write_state(fs, {"step": start, "steps": total, "finished": start >= total,
                            "config_hash": extra.get("config_hash"), "stage": objective.name})
     if start >= total:
         return TrainResult(objective.name, start, total, True, resumed_from, checkpoints, None,
@@ -240,12 +250,12 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 if not _params_finite(model):
                     raise NumericalError(f"{objective.name}: the weights became non-finite by step {done_steps}; "
                                          f"not saved, the last good checkpoint in {out_dir} is kept")
-                path = ckpt.save_checkpoint(out_dir, done_steps, model=model, optimizer=optimizer,
+                path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer,
                                             scheduler=scheduler, extra=dict(extra, step=done_steps), keep=stage.keep)
-                checkpoints = [str(p) for _, p in ckpt.list_checkpoints(out_dir)]
-                _write_state(out_dir, {"step": done_steps, "steps": total, "finished": done_steps >= total,
+                checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
+                _write_state(fs, {"step": done_steps, "steps": total, "finished": done_steps >= total,
                                        "config_hash": extra.get("config_hash"), "stage": objective.name,
-                                       "loss": ema, "checkpoint": Path(path).name})
+                                       "loss": ema, "checkpoint": split_location(path)[1]})
             if on_progress and (done_steps % stage.log_every == 0 or done_steps == stop):
                 rate = (time.perf_counter() - t_loop) / max(1, done_steps - start)
                 on_progress(Progress(objective.name, done_steps, total, ema if ema is not None else math.nan,

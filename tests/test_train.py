@@ -14,7 +14,7 @@ from models import build_model
 from orchestrator.cli import main as cli
 from tasks import checkpoint as ckpt
 from tasks.config import load_config
-from tasks.errors import NumericalError
+from tasks.errors import ConfigError, NumericalError
 from tasks.flow_io import read_flo, read_image
 from tasks.metrics import occlusion_f1
 from tasks.pseudo_label import ensemble_predict
@@ -54,6 +54,23 @@ def test_resume_from_a_mid_run_checkpoint_is_bitwise_equal(tmp_path):
     for k, v in sa["optimizer"]["state"].items():
         for name in ("exp_avg", "exp_avg_sq"):
             assert torch.equal(v[name], sb["optimizer"]["state"][k][name])
+
+
+def test_teachers_can_start_from_a_checkpoint_of_the_same_network_only(tmp_path):
+    """teacher.init_checkpoint: with lr 1e-12 the first checkpoint holds the init weights to 1e-9 (another seed's
+    random init differs by far more); a checkpoint of another width is refused naming both networks."""
+    source = train_teacher(tiny_cfg(), 0, tmp_path / "source").checkpoints[-1]
+    frozen = tiny_cfg(f"teacher.init_checkpoint={source}", "teacher.optim.lr=1e-12", "seed=5")
+    started = train_teacher(frozen, 0, tmp_path / "adapted")
+    a, b = weights(started.checkpoints[0]), weights(source)
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=0, atol=1e-9) for k in a)
+    fresh = weights(train_teacher(tiny_cfg("teacher.optim.lr=1e-12", "seed=5"), 0, tmp_path / "fresh").checkpoints[0])
+    assert max(float((fresh[k] - b[k]).abs().max()) for k in b) > 1e-3
+    assert ckpt.load_model_weights(started.checkpoints[0])[1]["init_from"] == source
+    with pytest.raises(ConfigError, match=r"width 0\.25.*width 0\.5"):
+        train_teacher(tiny_cfg(f"teacher.init_checkpoint={source}", "model.width=0.5"), 0, tmp_path / "wide")
+    assert cli(["teachers", "--preset", "tiny", "--run-dir", str(tmp_path / "run"), "--no-progress",
+                "--set", f"teacher.init_checkpoint={tmp_path / 'missing.pt'}"]) == 2
 
 
 def test_corrupt_newest_checkpoint_is_refused_and_the_previous_one_used(tmp_path):

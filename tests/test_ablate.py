@@ -1,0 +1,48 @@
+"""`distillflow ablate` end to end on a very small config: every row of the paper's ablation is trained and
+reported, rows share what they should, and a rerun recomputes nothing."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from orchestrator.ablate import ROWS
+from orchestrator.cli import main as cli
+from tasks import checkpoint as ckpt
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+SMALL = ["--set", "teacher.steps=6", "--set", "teacher.ckpt_every=2", "--set", "student.steps=4",
+         "--set", "student.ckpt_every=2", "--set", 'train_data=["synthetic?split=train&n=8&size=48x64"]',
+         "--set", "teacher.crop=[48, 64]", "--set", "student.crop=[40, 56]"]
+EVAL = "synthetic?split=test&n=3&size=48x64"
+
+
+def test_ablation_trains_every_row_and_reruns_nothing(ray_session, tmp_path):
+    root = tmp_path / "ablation"
+    args = ["ablate", "--preset", "tiny", "--run-dir", str(root), "--no-progress", "--eval", EVAL, *SMALL]
+    assert cli(args) == 0
+    report = json.loads((root / "ablation.json").read_text())
+    rows = {r["row"]: r for r in report["rows"]}
+    assert set(rows) == set(ROWS) and all(r["dataset"] == EVAL for r in rows.values())
+    for name, r in rows.items():
+        assert math.isfinite(r["epe_all"]) and r["epe_all"] > 0, name
+        assert r["model"] == ROWS[name][3]
+    # rows that are the same model report the same numbers; the others are different runs
+    assert rows["+ smoothness"]["epe_all"] == rows["photometric: census"]["epe_all"]
+    assert rows["no occlusion handling"]["epe_all"] != rows["+ occlusion handling"]["epe_all"]
+    # '+ data distillation' labels with a copy of the base run's teacher t0, not a retrained one
+    base = ckpt.load_model_weights(ckpt.latest_valid_checkpoint(root / "base" / "teachers" / "t0")[1])[0]
+    own = ckpt.load_model_weights(ckpt.latest_valid_checkpoint(root / "one-teacher" / "teachers" / "t0")[1])[0]
+    assert all(torch.equal(base[k], own[k]) for k in base)
+    assert len(json.loads((root / "one-teacher" / "labels" / "manifest.json").read_text())["members"]) == 3
+    markdown = (root / "ablation.md").read_text()
+    assert all(f"| {name} |" in markdown for name in ROWS)
+
+    stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.suffix in (".pt", ".parquet")}
+    assert cli(args) == 0
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.suffix in (".pt", ".parquet")} == stamps
+    assert json.loads((root / "ablation.json").read_text())["rows"] == report["rows"]
