@@ -20,6 +20,7 @@ class ProgressBoard:
         self.bars: dict[str, tqdm] = {}
         self.totals: dict[str, int] = {}
         self._last_log: dict[str, float] = {}
+        self._reported: set[str] = set()
         self.log_every_s = log_every_s
 
     def add(self, name: str, *, total: int, desc: str, initial: int = 0) -> None:
@@ -36,6 +37,12 @@ class ProgressBoard:
         step, loss, eta = progress["step"], progress.get("loss"), progress.get("eta_s")
         if name in self.bars:
             bar = self.bars[name]
+            if name not in self._reported:
+                # the first report: the clock starts now, not when the bar opened (an actor may have waited in
+                # Ray's queue for free CPUs), so the rate and ETA are the actor's own
+                self._reported.add(name)
+                bar.reset(total=self.totals[name])
+                bar.initial = step  # the rate counts from here (a resumed stage starts mid-way)
             bar.n = step
             bar.set_postfix_str(f"loss {loss:.4f}" if _finite(loss) else "", refresh=False)
             bar.refresh()

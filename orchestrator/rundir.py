@@ -135,7 +135,10 @@ class RunDirectory:
             # object stores have no folder rename: copy every object, then delete the originals
             src, dst = self.fs.fs_path(folder), self.fs.fs_path(stale)
             infos = self.fs.filesystem.get_file_info(pafs.FileSelector(src, recursive=True))
-            files = [i.path for i in infos if i.type == pafs.FileType.File]
+            # state.json last: while any object of the old stage is left, its state still names the old config,
+            # so a rerun after a kill here retires the rest too
+            files = sorted((i.path for i in infos if i.type == pafs.FileType.File),
+                           key=lambda f: (f.rsplit("/", 1)[-1] == "state.json", f))
             for f in files:
                 target = dst + f[len(src):]
                 self.fs.filesystem.create_dir(target.rpartition("/")[0], recursive=True)

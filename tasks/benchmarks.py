@@ -554,8 +554,10 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
         shards.append(str(path))
 
     def load() -> None:
-        forget_reused_members()
-        load_members(members, device=device, reuse=True)  # what label_shard does on a worker's first shard
+        # the loading a worker's first shard pays, timed on a separate copy: the copy label_shard reuses stays warm
+        # (timed on the reused one, every other 'label' round ran on freshly built modules and paid their first-call
+        # set-up, which a worker pays once, not per shard)
+        load_members(members, device=device, reuse=False)
 
     log(f"labeling: {len(members)} members × {len(items)} pairs {settings.label_size[0]}x{settings.label_size[1]}, "
         f"{settings.repeats} rounds")

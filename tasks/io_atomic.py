@@ -12,6 +12,17 @@ from typing import IO, Iterator
 TEMP_PREFIX = ".tmp-"
 
 
+def _file_mode() -> int:
+    """The mode a plain ``open()`` would give a new file (0o666 less the umask); ``mkstemp`` alone gives 0o600."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+#: read at import (the umask is a process setting); files written here get it, like any file the user makes
+FILE_MODE = _file_mode()
+
+
 def is_temp_name(name: str) -> bool:
     """True for the names :func:`atomic_open` uses for files still being written (readers skip them)."""
     return os.path.basename(name).startswith(TEMP_PREFIX)
@@ -26,6 +37,8 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX + path.name + ".", dir=path.parent)
     try:
+        with contextlib.suppress(OSError):  # some mounts (FUSE, SMB) refuse chmod: keep their default mode then
+            os.fchmod(fd, FILE_MODE)  # readable by whoever could read a file the user wrote (shared run folders)
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
             yield fh
             fh.flush()

@@ -201,3 +201,17 @@ def test_split_and_locate(tmp_path):
 def test_bad_uri_is_config_error():
     with pytest.raises(ConfigError, match="nosuch://x"):
         RunFS.open("nosuch://x/y")
+
+
+def test_atomic_writes_get_the_mode_of_an_ordinary_file(tmp_path):
+    """A temp-file-then-rename write is not left 0600 (mkstemp's mode): it gets 0666 less the umask, as open() does,
+    so a run folder shared with a group stays readable."""
+    import stat
+
+    from tasks.io_atomic import FILE_MODE, atomic_write_text
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    atomic_write_text(tmp_path / "atomic.txt", "x")
+    mode = stat.S_IMODE((tmp_path / "atomic.txt").stat().st_mode)
+    assert mode == stat.S_IMODE(plain.stat().st_mode) == FILE_MODE
