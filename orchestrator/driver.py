@@ -27,6 +27,7 @@ from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
 from tasks.errors import ConfigError, DataError, DistillFlowError
+from tasks.stages import teacher_stage_hash
 from tasks.storage import split_location
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
@@ -195,7 +196,7 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
     Returns ``(info, running, refs)`` for :func:`collect_teachers`; ``label`` prefixes the names (several run
     directories training at once, as in ``distillflow ablate``).
     """
-    expected = config_hash(cfg, section="teacher")
+    expected = teacher_stage_hash(cfg)
     info, running, refs = {}, {}, {}
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)
@@ -242,7 +243,7 @@ def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> 
     ``allow_partial``)."""
     from tasks.train import read_state
 
-    expected = config_hash(cfg, section="teacher")
+    expected = teacher_stage_hash(cfg)
     members, missing = [], []
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)

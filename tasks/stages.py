@@ -81,6 +81,16 @@ def _scalars(terms: dict) -> dict:
     return {k: float(v) for k, v in terms.items() if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
 
 
+def teacher_stage_hash(cfg: Config) -> str:
+    """What a finished teacher must have been trained with to be reused: the teacher config and, when the teachers
+    start from ``teacher.init_checkpoint``, that checkpoint's content (its sha256), not only its path."""
+    from tasks.checkpoint import checkpoint_fingerprint
+
+    base = config_hash(cfg, section="teacher")
+    init = cfg.teacher.init_checkpoint
+    return f"{base}:{checkpoint_fingerprint([init])[:16]}" if init else base
+
+
 def load_init_weights(cfg: Config, path: str | Path) -> dict:
     """The model weights of a verified checkpoint to start a stage from; its network must be the config's."""
     from tasks.checkpoint import load_model_weights
@@ -104,7 +114,7 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *,
     model = build_stage_model(cfg)
     data = open_training_data(cfg.train_data)
     objective = TeacherObjective(cfg, data, seed=seed)
-    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": config_hash(cfg, section="teacher"),
+    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": teacher_stage_hash(cfg),
              "teacher": index, "seed": seed, "init_from": cfg.teacher.init_checkpoint}
     init_state = load_init_weights(cfg, cfg.teacher.init_checkpoint) if cfg.teacher.init_checkpoint else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),

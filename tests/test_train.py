@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from tasks.errors import ConfigError, NumericalError
 from tasks.flow_io import read_flo, read_image
 from tasks.metrics import occlusion_f1
 from tasks.pseudo_label import ensemble_predict
-from tasks.stages import TeacherObjective, open_training_data, train_teacher
+from tasks.stages import TeacherObjective, open_training_data, teacher_stage_hash, train_teacher
 from tasks.synthetic import SyntheticScenes
 from tasks.train import build_stage_model, choose_device, seed_everything, train
 
@@ -67,6 +68,12 @@ def test_teachers_can_start_from_a_checkpoint_of_the_same_network_only(tmp_path)
     fresh = weights(train_teacher(tiny_cfg("teacher.optim.lr=1e-12", "seed=5"), 0, tmp_path / "fresh").checkpoints[0])
     assert max(float((fresh[k] - b[k]).abs().max()) for k in b) > 1e-3
     assert ckpt.load_model_weights(started.checkpoints[0])[1]["init_from"] == source
+    # the stage hash follows the init checkpoint's content: the same path with other weights is another teacher
+    before = teacher_stage_hash(frozen)
+    other = train_teacher(tiny_cfg("seed=9"), 0, tmp_path / "other").checkpoints[-1]
+    for suffix in ("", ".sha256"):
+        shutil.copyfile(other + suffix, source + suffix)
+    assert teacher_stage_hash(frozen) != before and teacher_stage_hash(tiny_cfg()) == teacher_stage_hash(tiny_cfg())
     with pytest.raises(ConfigError, match=r"width 0\.25.*width 0\.5"):
         train_teacher(tiny_cfg(f"teacher.init_checkpoint={source}", "model.width=0.5"), 0, tmp_path / "wide")
     assert cli(["teachers", "--preset", "tiny", "--run-dir", str(tmp_path / "run"), "--no-progress",
