@@ -100,7 +100,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
         inference_sizes=((384, 1280), (448, 1024)), inference_width=1.0,
         cost_volume_shape=(1, 64, 96, 320), cost_volume_repeats=7,
         label_teachers=2, label_members_per_teacher=5, label_width=0.5, label_size=(96, 128), label_pairs=8,
-        teacher_steps=20, ray_repeats=3,
+        teacher_steps=60, ray_repeats=3,  # long enough that process start-up (~2 s) is not most of a run
         student_steps=20, student_batch=4, student_crop=(80, 112))
 
 
