@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import ray
@@ -26,9 +25,8 @@ from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
-from tasks.errors import ConfigError, DataError, DistillFlowError
+from tasks.errors import ConfigError, DataError
 from tasks.stages import teacher_stage_hash
-from tasks.storage import split_location
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
 
@@ -276,18 +274,14 @@ def stage_labels(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_
 def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members: list[str], folder: str,
                desc: str) -> dict:
     """Write the shards under ``folder`` that are missing, corrupt, or made by another ensemble; keep the rest."""
-    from tasks.labeling import plan_shards
+    from tasks.labeling import plan_shards, shard_metadata
     from tasks.shards import validate_shard
 
     t0 = time.perf_counter()
     fingerprint = ckpt.checkpoint_fingerprint(members)
     plan = plan_shards(cfg.train_data, shard_size=cfg.labels.shard_size)
     manifest = run.read_manifest(folder)
-    metadata = {"distillflow.ensemble_fingerprint": fingerprint,
-                "distillflow.config_hash": config_hash(cfg, section="labels"),
-                "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
-                "distillflow.members": json.dumps([_member_name(m) for m in members]),
-                "distillflow.format": "1"}
+    metadata = shard_metadata(cfg, members, fingerprint)
     old = {s["name"]: s for s in manifest.get("shards", [])} if manifest.get("fingerprint") == fingerprint else {}
     shards, todo = [], []
     for k, items in enumerate(plan):
@@ -396,12 +390,6 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
-
-
-def _member_name(location: str) -> str:
-    """``t0/ckpt-000100.pt`` for a member checkpoint (its teacher folder and file name; path or URI)."""
-    folder, name = split_location(location)
-    return split_location(folder)[1] + "/" + name
 
 
 def _init_teacher(cfg: Config) -> int:

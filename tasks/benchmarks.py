@@ -510,10 +510,10 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
     label + load.
     """
     from tasks.checkpoint import checkpoint_fingerprint
-    from tasks.config import config_hash, to_dict
+    from tasks.config import to_dict
     from tasks.datasets import open_dataset
     from tasks.infer import to_tensor
-    from tasks.labeling import label_shard, plan_shards
+    from tasks.labeling import label_shard, plan_shards, shard_metadata
     from tasks.pseudo_label import forget_reused_members, label_samples, load_members
     from tasks.shards import write_shard
     from tasks.train import predict_pair
@@ -527,11 +527,7 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
     members = make_checkpoints(workdir / "teachers", teachers=settings.label_teachers,
                                members_per_teacher=settings.label_members_per_teacher, width=settings.label_width)
     items = plan_shards(cfg.train_data, shard_size=settings.label_pairs)[0]
-    metadata = {"distillflow.ensemble_fingerprint": checkpoint_fingerprint(members),
-                "distillflow.config_hash": config_hash(cfg, section="labels"),
-                "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
-                "distillflow.members": json.dumps([Path(m).parent.name + "/" + Path(m).name for m in members]),
-                "distillflow.format": "1"}
+    metadata = shard_metadata(cfg, members, checkpoint_fingerprint(members))
 
     # the reference: the same forward passes (every member on every pair, fw + bw batched), nothing else
     loaded = load_members(members, device=device)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections import defaultdict
 from typing import Sequence
 
-from tasks.config import from_dict
+from tasks.config import Config, config_hash, from_dict
 from tasks.datasets import open_dataset
 from tasks.errors import DataError
 from tasks.pseudo_label import label_samples, load_members
@@ -35,6 +36,23 @@ def plan_shards(specs: Sequence[str], *, shard_size: int) -> list[list[list]]:
         items = groups[size]
         plan.extend(items[k:k + shard_size] for k in range(0, len(items), shard_size))
     return plan
+
+
+def member_name(location: str) -> str:
+    """``t0/ckpt-00000100.pt`` for a member checkpoint (its teacher folder and file name; path or URI)."""
+    from tasks.storage import split_location
+
+    folder, name = split_location(location)
+    return split_location(folder)[1] + "/" + name
+
+
+def shard_metadata(cfg: Config, members: Sequence[str], fingerprint: str) -> dict[str, str]:
+    """The Parquet key-value metadata of every shard labelled by ``members`` (DESIGN §2; checked on read)."""
+    return {"distillflow.ensemble_fingerprint": fingerprint,
+            "distillflow.config_hash": config_hash(cfg, section="labels"),
+            "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
+            "distillflow.members": json.dumps([member_name(m) for m in members]),
+            "distillflow.format": "1"}
 
 
 def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence], out_path: str,
