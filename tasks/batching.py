@@ -48,6 +48,10 @@ class ConcatPairs(FlowDataset):
         d, i = self.locate(index)
         return self.datasets[d][i]
 
+    def images(self, index: int) -> FlowSample:
+        d, i = self.locate(index)
+        return self.datasets[d].images(i)
+
     def sample_ids(self) -> list[str]:
         return [sid for d in self.datasets for sid in d.sample_ids()]
 

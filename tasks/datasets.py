@@ -197,6 +197,11 @@ class PairDataset(FlowDataset):
     def __getitem__(self, index: int) -> FlowSample:
         return load_pair(self.entries[_index(index, len(self))], self.source)
 
+    def images(self, index: int) -> FlowSample:
+        """The pair's two frames, without decoding its ground-truth files."""
+        e = self.entries[_index(index, len(self))]
+        return load_pair(PairEntry(e.sample_id, e.img1, e.img2), self.source)
+
     def sample_ids(self) -> list[str]:
         """Ids of all pairs, without decoding any file."""
         return [e.sample_id for e in self.entries]

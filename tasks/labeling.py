@@ -26,7 +26,7 @@ def plan_shards(specs: Sequence[str], *, shard_size: int) -> list[list[list]]:
         ds = open_dataset(spec)
         ids = ds.sample_ids()
         for i, sid in enumerate(ids):
-            s = ds[i]
+            s = ds.images(i)
             size = (s.height, s.width)
             if size not in groups:
                 order.append(size)
@@ -70,7 +70,7 @@ def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence
     for spec, index, sample_id in items:
         if spec not in datasets:
             datasets[spec] = open_dataset(spec)
-        s = datasets[spec][int(index)]
+        s = datasets[spec].images(int(index))
         if s.sample_id != sample_id:
             raise DataError(f"dataset {spec} changed since the shard plan was made: item {index} is now "
                             f"{s.sample_id}, the plan says {sample_id}; rerun with --force to replan the labels")

@@ -48,6 +48,15 @@ class FlowDataset(Sequence[FlowSample]):
         """Stable ids of all samples, in order (subclasses override when this can avoid loading images)."""
         return [self[i].sample_id for i in range(len(self))]
 
+    def images(self, index: int) -> FlowSample:
+        """Sample ``index`` with its two images only, no ground truth: what training and labelling read.
+
+        Subclasses override it where the ground truth costs work to load or compute (decoding a GT file,
+        rendering a synthetic scene's exact flow and occlusion).
+        """
+        s = self[index]
+        return FlowSample(s.sample_id, s.source, s.img1, s.img2)
+
     def __iter__(self) -> Iterator[FlowSample]:
         for i in range(len(self)):
             yield self[i]

@@ -59,7 +59,7 @@ class TeacherObjective:
         idx = sample_indices(step, batch_size=self.cfg.teacher.batch_size, n=len(self.data), seed=self.seed)
         items = []
         for slot, i in enumerate(idx):
-            s = self.data[i]
+            s = self.data.images(i)
             d = resize_to_at_least({"img1": s.img1, "img2": s.img2}, self.crop)
             d = self.augment(d, item_rng(seed=self.seed, step=step, slot=slot))
             items.append({"img1": d["img1"], "img2": d["img2"]})

@@ -463,5 +463,11 @@ class SyntheticScenes(FlowDataset):
             flow_bw=gt["flow_bw"].copy(), occ_bw=gt["occ_bw"].copy(),
         )
 
+    def images(self, index: int) -> FlowSample:
+        """Frames (0, 1) of scene ``index`` without rendering its ground truth (training, labelling)."""
+        scene = self.scene(index)
+        return FlowSample(sample_id=self.sample_id(index), source="synthetic",
+                          img1=scene.frames[0].copy(), img2=scene.frames[1].copy())
+
     def __getitem__(self, index: int) -> FlowSample:  # type: ignore[override]
         return self.pair(index, 0)

@@ -163,6 +163,8 @@ def test_pair_of_different_sizes_and_unreadable_file(tmp_path):
     write_flo(root / "other-gt-flow" / "Seq" / "flow10.flo", np.zeros((6, 10, 2), np.float32))
     with pytest.raises(DataError, match=r"flow10\.flo is 6×10"):
         ds[0]
+    frames = ds.images(0)  # training and labelling read the frames only: a bad GT file is not decoded there
+    assert frames.flow is None and frames.img1.shape == (8, 10, 3)
     (root / "other-data" / "Seq" / "frame11.png").write_bytes(b"garbage")
     with pytest.raises(DataError, match=r"cannot decode image file .*frame11\.png"):
         ds[0]

@@ -63,6 +63,17 @@ def test_sample_fields(scenes):
         scenes[8]
 
 
+def test_images_are_the_pair_frames_without_rendering_gt():
+    fresh = SyntheticScenes(n=4, size=(H, W), seed=3, split="test")
+    s = fresh.images(2)
+    assert fresh.scene(2).pair_gt == {}  # no flow / occlusion computed for training and labelling
+    assert s.flow is None and s.occ is None and s.flow_bw is None
+    full = fresh[2]
+    assert s.sample_id == full.sample_id and s.source == full.source
+    np.testing.assert_array_equal(s.img1, full.img1)
+    np.testing.assert_array_equal(s.img2, full.img2)
+
+
 @pytest.mark.parametrize("direction", ["fw", "bw"])
 def test_gt_flow_warps_frames_onto_each_other(scenes, direction):
     noc_err, occ_err, raw_err = [], [], []
