@@ -108,16 +108,16 @@ class _StageActor:
 class TeacherActor(_StageActor):
     """Stage 1 for one teacher: trains (or resumes) into ``RUN/teachers/t<i>``, keeping the last checkpoints."""
 
-    def __init__(self, cfg_dict: dict, index: int, out_dir: str):
+    def __init__(self, cfg_dict: dict, index: int, out_dir: str, init: str | None = None):
         super().__init__(cfg_dict)
-        self.index, self.out_dir = index, out_dir
+        self.index, self.out_dir, self.init = index, out_dir, init
 
     def train(self, stop_after: int | None = None) -> dict:
         """Train to the configured step count from the newest valid checkpoint; returns the TrainResult as a dict."""
         from tasks.stages import train_teacher
 
         self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
-        result = train_teacher(self.cfg, self.index, self.out_dir, on_progress=self._on_progress,
+        result = train_teacher(self.cfg, self.index, self.out_dir, init=self.init, on_progress=self._on_progress,
                                stop_after=stop_after, warn=self._warn)
         return asdict(result)
 

@@ -53,6 +53,7 @@ def main(args: argparse.Namespace) -> int:
     check_inputs(cfg, args.command)  # a bad dataset fails here, before the run directory or Ray exist
     run = RunDirectory.open(args.run_dir or os.path.join("runs", cfg.preset), cfg, force=args.force)
     board = ProgressBoard(enabled=not args.no_progress)
+    teacher_init(cfg, run, warn=board.warn)  # a missing init checkpoint fails here, before Ray starts
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
     try:
         if args.command == "run":
@@ -89,10 +90,35 @@ def check_inputs(cfg: Config, command: str) -> None:
         specs += cfg.finetune.data
     for spec in dict.fromkeys(specs):
         check_dataset(spec)
-    init = cfg.teacher.init_checkpoint
-    if init and command in ("run", "teachers") and not ckpt.verify_checkpoint(init):
-        raise ConfigError(f"teacher.init_checkpoint = {init}: no such checkpoint, or it fails its sha256 check "
-                          f"(its .sha256 sidecar must sit beside it); give a ckpt-*.pt of a finished run")
+
+
+def teacher_init(cfg: Config, run: RunDirectory, *, warn=None) -> str | None:
+    """Where the teachers read ``teacher.init_checkpoint``: a copy pinned in ``RUN/teachers/init.pt``.
+
+    The first use copies the (verified) checkpoint there and records its source and sha256 in
+    ``RUN/teachers/init.json``; a changed source is pinned again (and its new sha256 retrains the teachers). When
+    the source is gone later (another run's rotation deleted it, a mount is away), the pinned copy of that same
+    path carries the run on, so finished teachers stay reusable and the later stages keep working.
+    """
+    source = cfg.teacher.init_checkpoint
+    if not source:
+        return None
+    pinned, record_at = run.path("teachers", "init.pt"), run.path("teachers", "init.json")
+    record = run.read_json(record_at) or {}
+    same_source = record.get("source") == source and ckpt.verify_checkpoint(pinned)
+    if ckpt.verify_checkpoint(source):
+        if not (same_source and record.get("sha256") == ckpt.checkpoint_sha256(source)):
+            digest = ckpt.copy_checkpoint(source, pinned)
+            run.write_text(record_at, json.dumps({"source": source, "sha256": digest}, indent=2) + "\n")
+        return pinned
+    if same_source:
+        if warn is not None:
+            warn(f"teacher.init_checkpoint {source} is gone or fails its sha256 check; using the copy pinned in "
+                 f"{pinned} when the teachers started (sha256 {record.get('sha256', '?')[:16]}…)")
+        return pinned
+    raise ConfigError(f"teacher.init_checkpoint = {source}: no such checkpoint, or it fails its sha256 check "
+                      f"(its .sha256 sidecar must sit beside it), and {run.root} holds no pinned copy of it; "
+                      f"give a ckpt-*.pt of a finished run")
 
 
 def run_pipeline(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
@@ -194,7 +220,8 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
     Returns ``(info, running, refs)`` for :func:`collect_teachers`; ``label`` prefixes the names (several run
     directories training at once, as in ``distillflow ablate``).
     """
-    expected = teacher_stage_hash(cfg)
+    init = teacher_init(cfg, run, warn=board.warn)
+    expected = teacher_stage_hash(cfg, init=init)
     info, running, refs = {}, {}, {}
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)
@@ -204,7 +231,7 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
             info[f"t{i}"] = {"status": "reused", "steps": cfg.teacher.steps}
             continue
         actor = actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
-                                            name=None).remote(to_dict(cfg), i, out)
+                                            name=None).remote(to_dict(cfg), i, out, init)
         running[f"{label}t{i}"] = actor
         refs[f"{label}t{i}"] = actor.train.remote()
         board.add(f"{label}t{i}", total=cfg.teacher.steps, desc=f"teacher {label}t{i}")
@@ -241,7 +268,7 @@ def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> 
     ``allow_partial``)."""
     from tasks.train import read_state
 
-    expected = teacher_stage_hash(cfg)
+    expected = teacher_stage_hash(cfg, init=teacher_init(cfg, run))
     members, missing = [], []
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)

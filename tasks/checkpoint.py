@@ -269,6 +269,26 @@ def verify_checkpoint(path: str | os.PathLike, *, fs: RunFS | None = None) -> bo
     return True
 
 
+def checkpoint_sha256(path: str | os.PathLike, *, fs: RunFS | None = None) -> str:
+    """The sha256 a checkpoint's sidecar records (CheckpointError if the sidecar is missing or malformed)."""
+    fs, location = locate(path, fs)
+    return _read_sidecar(fs, location)
+
+
+def copy_checkpoint(source: str | os.PathLike, dest: str | os.PathLike) -> str:
+    """Copy a verified checkpoint and its sidecar to ``dest`` (a path or URI): the bytes are checked against the
+    source's sidecar first, the copy is written atomically, then its sidecar. Returns the sha256."""
+    src_fs, src = locate(source)
+    data = _read_verified(src_fs, src)
+    dst_fs, dst = locate(dest)
+    dst_fs.makedirs()
+    digest = hashlib.sha256(data).hexdigest()
+    dst_fs.delete(dst + SIDECAR_SUFFIX)  # the old sidecar must not vouch for new bytes while they are written
+    dst_fs.write_bytes_atomic(dst, data)
+    dst_fs.write_text_atomic(dst + SIDECAR_SUFFIX, f"{digest}  {os.path.basename(str(dest))}\n")
+    return digest
+
+
 # ---- loading -----------------------------------------------------------------------------------------------------
 
 def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | None = None) -> dict:

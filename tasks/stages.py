@@ -81,14 +81,16 @@ def _scalars(terms: dict) -> dict:
     return {k: float(v) for k, v in terms.items() if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
 
 
-def teacher_stage_hash(cfg: Config) -> str:
+def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None) -> str:
     """What a finished teacher must have been trained with to be reused: the teacher config and, when the teachers
-    start from ``teacher.init_checkpoint``, that checkpoint's content (its sha256), not only its path."""
+    start from ``teacher.init_checkpoint``, that checkpoint's content (its sha256), not only its path. ``init``: where
+    that checkpoint is read (a run's pinned copy of it; default the configured path)."""
     from tasks.checkpoint import checkpoint_fingerprint
 
     base = config_hash(cfg, section="teacher")
-    init = cfg.teacher.init_checkpoint
-    return f"{base}:{checkpoint_fingerprint([init])[:16]}" if init else base
+    if not cfg.teacher.init_checkpoint:
+        return base
+    return f"{base}:{checkpoint_fingerprint([init or cfg.teacher.init_checkpoint])[:16]}"
 
 
 def load_init_weights(cfg: Config, path: str | Path) -> dict:
@@ -105,18 +107,20 @@ def load_init_weights(cfg: Config, path: str | Path) -> dict:
     return state
 
 
-def train_teacher(cfg: Config, index: int, out_dir: str | Path, *,
+def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | Path | None = None,
                   on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
                   warn: Callable[[str], None] | None = None) -> TrainResult:
-    """Train (or resume) teacher ``index`` into ``out_dir``."""
+    """Train (or resume) teacher ``index`` into ``out_dir``; ``init``: where ``teacher.init_checkpoint`` is read
+    (a run's pinned copy of it; default the configured path)."""
     seed = teacher_seed(cfg, index)
     seed_everything(seed)
     model = build_stage_model(cfg)
     data = open_training_data(cfg.train_data)
     objective = TeacherObjective(cfg, data, seed=seed)
-    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": teacher_stage_hash(cfg),
+    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": teacher_stage_hash(cfg, init=init),
              "teacher": index, "seed": seed, "init_from": cfg.teacher.init_checkpoint}
-    init_state = load_init_weights(cfg, cfg.teacher.init_checkpoint) if cfg.teacher.init_checkpoint else None
+    source = init or cfg.teacher.init_checkpoint
+    init_state = load_init_weights(cfg, source) if cfg.teacher.init_checkpoint else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
 

@@ -123,6 +123,31 @@ def test_another_config_is_refused_unless_forced(tiny_run, tmp_path, capsys):
     assert report["stages"]["student"]["status"] == "trained" and report["stages"]["student"]["steps"] == 25
 
 
+def test_init_checkpoint_is_pinned_and_outlives_its_source(tiny_run, tmp_path, capsys):
+    """teacher.init_checkpoint is copied into RUN/teachers/init.pt: once the source is gone (another run's rotation
+    deleted it), the same command reuses every stage; a run directory without the copy is refused, naming it."""
+    source_dir = tmp_path / "source"
+    shutil.copytree(tiny_run / "teachers" / "t0", source_dir)
+    source = str(sorted(source_dir.glob("ckpt-*.pt"))[-1])
+    adapt = ["--set", f"teacher.init_checkpoint={source}", "--set", "teacher.steps=10", "--set", "student.steps=5"]
+    run_dir = tmp_path / "adapted"
+    assert _run(run_dir, *adapt) == 0
+    pinned = run_dir / "teachers" / "init.pt"
+    assert pinned.read_bytes() == Path(source).read_bytes() and ckpt.verify_checkpoint(pinned)
+    assert json.loads((run_dir / "teachers" / "init.json").read_text())["source"] == source
+    before = _snapshot(run_dir)
+    for suffix in ("", ".sha256"):
+        os.remove(source + suffix)
+    capsys.readouterr()
+    assert _run(run_dir, *adapt) == 0
+    report = _report(run_dir)
+    assert report["recomputed"] == [] and _snapshot(run_dir) == before
+    assert f"teacher.init_checkpoint {source} is gone" in capsys.readouterr().err
+    assert _run(tmp_path / "fresh", *adapt) == 2
+    err = capsys.readouterr().err
+    assert f"teacher.init_checkpoint = {source}: no such checkpoint" in err and "no pinned copy" in err
+
+
 def test_allow_partial_labels_with_the_finished_teachers(ray_session, tmp_path, capsys):
     from tasks.config import load_config
     from tasks.stages import train_teacher
