@@ -202,18 +202,22 @@ def save_checkpoint(fs_or_dir: DirLike, step: int, *, model: torch.nn.Module, op
     _check_weights_only(state, "checkpoint")
     buffer = io.BytesIO()
     torch.save(state, buffer)
-    data = buffer.getvalue()
-    digest = hashlib.sha256(data).hexdigest()
 
     fs = _dir_fs(fs_or_dir)
     fs.makedirs()
     name = checkpoint_name(step)
-    location = fs.join(name)
-    fs.delete(name + SIDECAR_SUFFIX)  # re-saving a step: the old sidecar must not vouch for the new bytes
-    fs.write_bytes_atomic(name, data)
-    fs.write_text_atomic(name + SIDECAR_SUFFIX, f"{digest}  {name}\n")
+    _write_with_sidecar(fs, name, buffer.getvalue())
     _rotate(fs, keep=keep, newest=int(step))
-    return location
+    return fs.join(name)
+
+
+def _write_with_sidecar(fs: RunFS, location: str, data: bytes) -> str:
+    """Write checkpoint bytes atomically at ``location``, then their sha256 sidecar; returns the sha256."""
+    digest = hashlib.sha256(data).hexdigest()
+    fs.delete(location + SIDECAR_SUFFIX)  # rewriting a file: the old sidecar must not vouch for the new bytes
+    fs.write_bytes_atomic(location, data)
+    fs.write_text_atomic(location + SIDECAR_SUFFIX, f"{digest}  {os.path.basename(location)}\n")
+    return digest
 
 
 # ---- listing and verifying ---------------------------------------------------------------------------------------
@@ -282,11 +286,7 @@ def copy_checkpoint(source: str | os.PathLike, dest: str | os.PathLike) -> str:
     data = _read_verified(src_fs, src)
     dst_fs, dst = locate(dest)
     dst_fs.makedirs()
-    digest = hashlib.sha256(data).hexdigest()
-    dst_fs.delete(dst + SIDECAR_SUFFIX)  # the old sidecar must not vouch for new bytes while they are written
-    dst_fs.write_bytes_atomic(dst, data)
-    dst_fs.write_text_atomic(dst + SIDECAR_SUFFIX, f"{digest}  {os.path.basename(str(dest))}\n")
-    return digest
+    return _write_with_sidecar(dst_fs, dst, data)
 
 
 # ---- loading -----------------------------------------------------------------------------------------------------
