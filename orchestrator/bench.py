@@ -1,4 +1,4 @@
-"""``distillflow bench [--json] [--quick]``: the performance benchmarks (tasks.benchmarks) and the Ray one.
+"""``distillflow bench [--json] [--quick]``: the performance benchmarks (the `benchmarks` package) and the Ray one.
 
 The Ray benchmark compares, in interleaved rounds, two short teacher runs (a) one after the other in one fresh
 process with 2 torch threads, (b) as two ``TeacherActor``s in parallel with 1 CPU each, and (c) as two bare
@@ -23,7 +23,7 @@ import ray
 import torch
 
 from orchestrator import actors
-from tasks import benchmarks as bm
+import benchmarks as bm
 from tasks.config import to_dict
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tasks import benchmarks as bm
+import benchmarks as bm
 
 REPO = Path(__file__).resolve().parents[1]
 

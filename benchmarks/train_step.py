@@ -1,0 +1,80 @@
+"""train_step: a teacher step (fw + bw in one batched run, census loss, backward, Adam) against the measured peak."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Callable
+
+import torch
+
+from benchmarks.harness import (BenchSettings, demo_config, interleave, log, median, synthetic_spec)
+from benchmarks.flops import count_flops, op_time_shares, peak_cases
+
+
+def teacher_step_fn(*, size: tuple[int, int], batch: int, width: float,
+                    device: torch.device) -> Callable[[], float]:
+    """One teacher training step on a fixed batch (occlusion-masked loss, after the warm-up), as a callable."""
+    from models import build_model
+    from tasks.stages import TeacherObjective, open_training_data
+
+    cfg = demo_config([f"model.width={width}", f"teacher.crop=[{size[0]}, {size[1]}]",
+                        f"teacher.batch_size={batch}",
+                        "train_data=" + json.dumps([synthetic_spec(n=max(2, batch), size=size)])])
+    torch.manual_seed(0)
+    model = build_model(cfg.model.arch, width=cfg.model.width).to(device).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.teacher.optim.lr)
+    objective = TeacherObjective(cfg, open_training_data(cfg.train_data), seed=0)
+    data = {k: v.to(device) for k, v in objective.make_batch(0).items()}
+    step_index = cfg.teacher.steps  # past the warm-up: the occlusion-masked loss
+    clip = cfg.teacher.optim.grad_clip
+
+    def step() -> float:
+        loss, _ = objective.loss(model, data, step_index)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        optimizer.step()
+        return float(loss.detach())
+
+    return step
+
+
+def bench_train_step(settings: BenchSettings, *, device: torch.device) -> dict:
+    """Samples/s and FLOP/s of the teacher step at each size, over the peak measured in the same rounds."""
+    steps = {}
+    flops = {}
+    for size in settings.train_sizes:
+        key = f"{size[0]}x{size[1]}"
+        steps[key] = teacher_step_fn(size=size, batch=settings.train_batch, width=settings.train_width,
+                                     device=device)
+        flops[key] = count_flops(steps[key])  # one step, forward + backward (also a warm-up)
+    peaks, peak_flops = peak_cases(settings, device=device)
+    cases = dict(peaks, **{f"step_{k}": fn for k, fn in steps.items()})
+    log(f"train_step: {len(steps)} sizes × {settings.repeats} rounds")
+    times = interleave(cases, repeats=settings.repeats, device=device)
+    rounds = settings.repeats
+    # peak_i = max(matmul FLOPs / t, conv FLOPs / t) of round i
+    peak_i = [max(peak_flops["matmul"] / times["peak_matmul"][i], peak_flops["conv2d"] / times["peak_conv2d"][i])
+              for i in range(rounds)]
+    out: dict = {"model": "irr_pwc", "width": settings.train_width, "batch_pairs": settings.train_batch,
+                 "peak_matmul_gflops": peak_flops["matmul"] / median(times["peak_matmul"]) / 1e9,
+                 "peak_conv2d_gflops": peak_flops["conv2d"] / median(times["peak_conv2d"]) / 1e9}
+    out["peak_gflops"] = max(out["peak_matmul_gflops"], out["peak_conv2d_gflops"])
+    fraction = math.nan
+    for key in steps:
+        t = times[f"step_{key}"]
+        out[f"step_ms_{key}"] = median(t) * 1e3
+        out[f"samples_per_s_{key}"] = settings.train_batch / median(t)
+        out[f"gflop_per_step_{key}"] = flops[key] / 1e9
+        out[f"gflops_{key}"] = flops[key] / median(t) / 1e9
+        # fraction of peak = (FLOPs per step / step time) / peak FLOP/s, per round, median
+        fraction = median([flops[key] / t[i] / peak_i[i] for i in range(rounds)])
+        out[f"fraction_of_peak_{key}"] = fraction
+    out["fraction_of_peak"] = fraction  # at the largest (last) size
+    # where the largest step's time goes: FLOP-free ops (warps, census, activations, concatenations) dilute the rate
+    for kind, share in op_time_shares(steps[key], device=device).items():
+        out[f"time_share_{kind}_{key}"] = share
+    return out
+
+
