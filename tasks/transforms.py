@@ -6,8 +6,9 @@ Every transform is a callable ``t(sample, rng) -> sample`` on a dict of NumPy ar
 * ``img1``, ``img2`` — H×W×3 float32 in [0, 1] (required);
 * ``flow_fw`` (I1 → I2, on frame 1's grid), ``flow_bw`` (I2 → I1, on frame 2's grid) — H×W×2 float32;
 * ``conf_fw`` / ``occ_fw`` / ``valid`` (frame 1's grid) and ``conf_bw`` / ``occ_bw`` (frame 2's grid) — H×W,
-  bool, integer 0/1 (treated as bool, dtype kept) or float (resampled bilinearly); conf: 1 = confident,
-  occ: 1 = occluded, valid: 1 = flow known. Bool masks are resampled by nearest neighbour.
+  bool, integer 0/1 (treated as bool, dtype kept) or float (dtype kept); conf: 1 = confident, occ: 1 = occluded,
+  valid: 1 = flow known. Masks stay binary through resampling, as the paper's M is 0/1: bool and integer masks by
+  nearest neighbour, float masks bilinearly and then thresholded at 0.5.
 * a sparse ``valid`` (any dtype, some pixel not 1, e.g. KITTI) switches frame 1's fields to nearest sampling, so
   every kept vector is an original measurement (transformed), never a blend with unknown pixels.
 
@@ -17,9 +18,19 @@ generator reproduces the result.
 
 Geometric transforms map frame 1 by an affine A1 and frame 2 by A2 (old pixel → new pixel) and transform the
 flow *vectors*: the new forward flow at q is A2(p + wf(p)) − q with p = A1⁻¹ q, the new backward flow at q is
-A1(p + wb(p)) − q with p = A2⁻¹ q. A pixel whose source lies outside the old frame, or whose match falls outside
-the new (or old) frame, becomes unconfident / occluded while its flow is kept — that is how a crop hallucinates
-occlusions the teacher never saw. ``valid`` only loses pixels whose source is outside the old frame.
+A1(p + wb(p)) − q with p = A2⁻¹ q.
+
+Labels through a geometric transform (DistillFlow §3.4, Fig. 2a): the teacher saw the full frame, so a pixel whose
+match leaves the *new* frame (a crop hallucinates that occlusion) keeps the teacher's flow *and its confidence*:
+that supervised label is what teaches the student to predict motion out of the frame. Only a pixel whose own
+source lies outside the teacher's frame (affine padding) loses it:
+
+    conf'(q) = conf(A⁻¹q) · [A⁻¹q inside the old frame]        (confidence, and GT ``valid`` alike)
+    occ'(q)  = occ(A⁻¹q)  ∨ [A⁻¹q outside the old frame]       (the teacher's own occlusion Oᵀ)
+
+The student's occlusion Õ of the transformed pair (its fw-bw check counts a match outside the frame as occluded)
+is what gains the out-of-frame pixels, so variant 1's O' = clip(Õ − Oᵀ, 0, 1) is non-zero exactly on the
+hallucinated occlusions.
 """
 
 from __future__ import annotations
@@ -123,10 +134,10 @@ def _warp_image(img: np.ndarray, a: np.ndarray, out_hw: tuple[int, int], *, resi
 
 
 def _sample_mask(mask: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Resample a mask: nearest for bool, bilinear (clipped to [0, 1]) for float."""
+    """Resample a mask and keep it binary: nearest for bool, bilinear thresholded at 0.5 for float (dtype kept)."""
     if mask.dtype == bool:
         return geo.nearest_sample(mask, x, y)
-    return np.clip(geo.bilinear_sample(mask.astype(np.float32), x, y, padding="border"), 0.0, 1.0)
+    return (geo.bilinear_sample(mask.astype(np.float32), x, y, padding="border") >= 0.5).astype(np.float32)
 
 
 def _and(mask: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -149,7 +160,6 @@ def _direction(sample: Sample, out: Sample, *, flow_key: str, mask_keys: Sequenc
     src_ok = geo.in_frame(px, py, h, w)
     if sparse:  # every kept sparse GT vector is an original measurement, moved to its nearest new pixel
         px, py = np.clip(np.rint(px), 0, w - 1), np.clip(np.rint(py), 0, h - 1)
-    match_ok = np.ones((h2, w2), bool)
     flow = sample.get(flow_key)
     if flow is not None:
         if sparse:
@@ -160,19 +170,14 @@ def _direction(sample: Sample, out: Sample, *, flow_key: str, mask_keys: Sequenc
         nx, ny = geo.apply_affine(a_dst, tx, ty)  # A_dst(p + w(p))
         sx, sy = geo.apply_affine(a_src, px, py)  # A_src(p) (= q for dense flow)
         out[flow_key] = np.stack([nx - sx, ny - sy], axis=-1).astype(np.float32)
-        match_ok = geo.in_frame(tx, ty, h, w) & geo.in_frame(nx, ny, h2, w2)
     for key in mask_keys:
         if key not in sample:
             continue
         mask = sample[key]
         integer = np.issubdtype(mask.dtype, np.integer)  # e.g. uint8 0/1 from a shard: handled as bool
         m = _sample_mask(mask != 0 if integer else mask, px, py)
-        if key == "valid":
-            m = _and(m, src_ok)
-        elif key.startswith("occ"):
-            m = _or(m, ~(src_ok & match_ok))
-        else:
-            m = _and(m, src_ok & match_ok)
+        # conf'/valid' = m(A⁻¹q)·[A⁻¹q in the old frame]; occ' = m(A⁻¹q) ∨ [A⁻¹q outside]; never the match (§3.4)
+        m = _or(m, ~src_ok) if key.startswith("occ") else _and(m, src_ok)
         out[key] = m.astype(mask.dtype) if integer else m
 
 
@@ -229,7 +234,8 @@ class RandomApply:
 
 @dataclass
 class RandomCrop:
-    """Crop the same random H×W window from both frames (flow vectors unchanged; matches leaving it → occluded)."""
+    """Crop the same random H×W window from both frames (flow vectors and confidence unchanged, even where a
+    match leaves the window: the hallucinated occlusions the student learns)."""
 
     size: int | tuple[int, int]
 

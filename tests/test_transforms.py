@@ -1,4 +1,5 @@
-"""Challenging transformations: flow vectors follow the geometry, occlusion/confidence follow the crop, reproducible."""
+"""Challenging transformations: flow vectors follow the geometry, a crop keeps the teacher's confidence (§3.4),
+only a source outside the teacher's frame loses it, masks stay binary, reproducible."""
 
 from __future__ import annotations
 
@@ -108,7 +109,7 @@ def test_flip_mirrors_images_and_flips_flow_signs(samples):
     assert np.array_equal(same["flow_fw"], s["flow_fw"])
 
 
-def test_crop_hallucinates_occlusion_and_keeps_flow(samples):
+def test_crop_keeps_the_teachers_flow_and_confidence_where_the_match_leaves_it(samples):
     s = dict(samples[0])
     s["occ_fw"] = ~s.pop("conf_fw")  # occlusion view for frame 1, confidence view for frame 2
     rng = np.random.default_rng(5)
@@ -120,11 +121,82 @@ def test_crop_hallucinates_occlusion_and_keeps_flow(samples):
     y, x = np.mgrid[0:48, 0:64]
     tx, ty = x + out["flow_fw"][..., 0], y + out["flow_fw"][..., 1]
     leaves = (tx < -0.5) | (tx >= 63.5) | (ty < -0.5) | (ty >= 47.5)
-    assert leaves.sum() > 20 and (leaves & ~s["occ_fw"][win]).sum() > 20  # new occlusions appear
-    assert np.array_equal(out["occ_fw"], s["occ_fw"][win] | leaves)
-    tx, ty = x + out["flow_bw"][..., 0], y + out["flow_bw"][..., 1]
-    leaves_bw = (tx < -0.5) | (tx >= 63.5) | (ty < -0.5) | (ty >= 47.5)
-    assert np.array_equal(out["conf_bw"], s["conf_bw"][win] & ~leaves_bw)
+    assert leaves.sum() > 20 and (leaves & ~s["occ_fw"][win]).sum() > 20  # matches that leave the crop exist
+    # §3.4: those pixels keep the teacher's own occlusion / confidence (the old rule marked them occluded)
+    assert np.array_equal(out["occ_fw"], s["occ_fw"][win])
+    assert np.array_equal(out["conf_bw"], s["conf_bw"][win])
+
+
+def constant_flow_sample(u: float = 8.0, *, h: int = 32, w: int = 48) -> dict:
+    """Frames with a constant u-px horizontal flow, every pixel confident (both directions)."""
+    rng = np.random.default_rng(0)
+    return {"img1": rng.random((h, w, 3), dtype=np.float32), "img2": rng.random((h, w, 3), dtype=np.float32),
+            "flow_fw": np.broadcast_to(np.float32([u, 0]), (h, w, 2)).copy(),
+            "flow_bw": np.broadcast_to(np.float32([-u, 0]), (h, w, 2)).copy(),
+            "conf_fw": np.ones((h, w), np.float32), "conf_bw": np.ones((h, w), np.float32)}
+
+
+def cropped_constant_flow() -> tuple[dict, slice]:
+    """The constant 8 px sample cropped to 16×24 inside the frame, and the columns whose match leaves the crop."""
+    out = T.warp_sample(constant_flow_sample(), geo.translation(-10, -8), geo.translation(-10, -8), (16, 24))
+    return out, slice(24 - 8, 24)
+
+
+def test_crop_of_a_constant_flow_keeps_the_rightmost_columns_confident():
+    out, leaving = cropped_constant_flow()
+    np.testing.assert_array_equal(out["conf_fw"], 1.0)  # the right-most 8 columns included
+    np.testing.assert_allclose(out["flow_fw"][:, leaving], np.broadcast_to([8.0, 0.0], (16, 8, 2)))
+    assert set(np.unique(out["conf_bw"])) == {1.0}
+
+
+def test_student_loss_has_a_gradient_where_the_match_leaves_the_crop():
+    import torch
+
+    from tasks import losses
+
+    out, leaving = cropped_constant_flow()
+    pred = torch.zeros(1, 2, 16, 24, requires_grad=True)
+    target = torch.from_numpy(out["flow_fw"]).permute(2, 0, 1)[None]
+    conf = torch.from_numpy(out["conf_fw"])[None, None]
+    losses.distillation_loss(pred, target, conf).backward()  # Ldis = Σψ(wᵀ − w̃)·Mᵀ/ΣMᵀ
+    assert float(pred.grad[0, 0, :, leaving].abs().min()) > 0  # the u component, pulled towards 8 px
+
+
+def test_variant1_hallucinated_occlusion_is_exactly_the_pixels_leaving_the_crop():
+    import torch
+
+    from tasks.occlusion import fb_occlusion
+
+    out, leaving = cropped_constant_flow()
+    fw = torch.from_numpy(out["flow_fw"]).permute(2, 0, 1)[None]
+    bw = torch.from_numpy(out["flow_bw"]).permute(2, 0, 1)[None]
+    occ_student, _ = fb_occlusion(fw, bw)  # Õ: a student predicting the teacher's flow exactly
+    occ_teacher = 1.0 - out["conf_fw"]      # Oᵀ = 1 − Mᵀ
+    o_prime = T.hallucinated_occlusion(occ_student[0, 0].numpy(), occ_teacher)  # O' = clip(Õ − Oᵀ, 0, 1)
+    expected = np.zeros((16, 24), np.float32)
+    expected[:, leaving] = 1.0
+    np.testing.assert_array_equal(o_prime, expected)
+
+
+def test_only_pixels_whose_source_is_outside_the_teachers_frame_lose_their_label():
+    s = constant_flow_sample(0.0)
+    s["occ_fw"] = np.zeros((32, 48), bool)
+    s["valid"] = np.ones((32, 48), bool)
+    a = geo.translation(6, 0)  # content moves right: new columns 0..5 have their source outside the old frame
+    out = T.warp_sample(s, a, a, (32, 48))
+    outside = np.zeros((32, 48), bool)
+    outside[:, :6] = True
+    np.testing.assert_array_equal(out["conf_fw"], (~outside).astype(np.float32))
+    np.testing.assert_array_equal(out["occ_fw"], outside)
+    np.testing.assert_array_equal(out["valid"], ~outside)
+
+
+def test_float_masks_stay_binary_through_resampling():
+    s = constant_flow_sample()
+    s["conf_fw"][:, :20] = 0.0
+    out = T.RandomAffine(rotation=15.0)(s, np.random.default_rng(3))
+    assert out["conf_fw"].dtype == np.float32 and set(np.unique(out["conf_fw"])) <= {0.0, 1.0}
+    assert 0 < out["conf_fw"].mean() < 1
 
 
 def test_crop_larger_than_image_names_shapes(samples):
