@@ -10,7 +10,7 @@ Rows (each trained with the same preset and overrides, the only change being the
 | + model distillation | the ensemble of the base teachers (last 5 checkpoints each) | ensemble |
 | + data distillation | student on the labels of ONE base teacher (5 checkpoints) | student |
 | + both | student on the labels of the ensemble (the full pipeline) | student |
-| photometric brightness / ssim | teacher as '+ smoothness' with another photometric loss | teacher0 |
+| photometric: brightness / brightness + SSIM / census | teacher with occlusion masks and *no* smoothness (the paper's photometric ablation), each photometric loss | teacher0 |
 
 Every row is an ordinary run directory under ``RUN/ablation/<row>`` (resumable, cached); rows that share a stage
 reuse it (the '+ data distillation' row starts from a copy of the base run's teacher t0).
@@ -43,10 +43,13 @@ ROWS = {
     "+ model distillation": ("base", [], "teachers", "ensemble"),
     "+ data distillation": ("one-teacher", ["teacher.count=1"], "student", "student"),
     "+ both": ("base", [], "student", "student"),
-    "photometric: brightness": ("brightness", ["teacher.photometric=brightness", "teacher.count=1"], "teachers",
-                                "teacher0"),
-    "photometric: ssim": ("ssim", ["teacher.photometric=ssim", "teacher.count=1"], "teachers", "teacher0"),
-    "photometric: census": ("base", [], "teachers", "teacher0"),
+    # the paper's photometric ablation: occlusion masks, no smoothness term; its "SSIM" row is brightness + SSIM
+    "photometric: brightness": ("brightness", ["teacher.photometric=brightness", "teacher.smooth_weight=0",
+                                               "teacher.count=1"], "teachers", "teacher0"),
+    "photometric: brightness + SSIM": ("brightness-ssim", ["teacher.photometric=brightness+ssim",
+                                                           "teacher.smooth_weight=0", "teacher.count=1"],
+                                       "teachers", "teacher0"),
+    "photometric: census": ("occ", ["teacher.smooth_weight=0", "teacher.count=1"], "teachers", "teacher0"),
 }
 
 

@@ -15,7 +15,7 @@ STAGES = ("teachers", "label", "student", "finetune")
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=("tiny", "demo", "paper"), help="configuration preset (default: demo)")
+    p.add_argument("--preset", choices=("tiny", "demo", "paper", "paper-sintel"), help="configuration preset (default: demo)")
     p.add_argument("--config", metavar="FILE", help="YAML config file (overrides the preset)")
     p.add_argument("--run-dir", metavar="DIR", default=None,
                    help="run directory, local path or pyarrow.fs URI such as s3://bucket/run (default: runs/<preset>)")

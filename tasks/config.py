@@ -16,7 +16,7 @@ import yaml
 
 from tasks.errors import ConfigError
 
-PHOTOMETRIC = ("census", "ssim", "brightness")
+PHOTOMETRIC = ("census", "ssim", "brightness", "brightness+ssim")
 SCHEDULES = ("constant", "disrupted")
 DEVICES = ("auto", "cpu", "cuda")
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
@@ -62,6 +62,21 @@ class StageConfig:
 
 
 @dataclass
+class AugmentConfig:
+    """Geometric and colour augmentation of stage 1 and fine-tuning (the paper uses crop, scale, flip, rotation and
+    translation "for both unsupervised and supervised training", milder on KITTI): a horizontal flip, then with
+    ``affine_prob`` a zoom-in by up to 1 + ``max_scale`` with a rotation and translation about the centre (both
+    frames, plus a small relative jitter of frame 2), then the crop, then colour jitter."""
+
+    flip_prob: float = 0.5
+    affine_prob: float = 0.5
+    max_scale: float = 0.15
+    max_rotation_deg: float = 3.0
+    max_translation: float = 0.03
+    color_prob: float = 1.0
+
+
+@dataclass
 class TeacherConfig(StageConfig):
     """Stage 1: N independent teachers, L1 = Lpho + 0.1·Lsmo after a warm-up on all pixels."""
 
@@ -74,8 +89,11 @@ class TeacherConfig(StageConfig):
     #: a sample whose fw-bw check marks more than this share occluded gets no mask that step (collapse guard;
     #: 1.0 disables it)
     max_occluded: float = 0.5
-    #: weights of the pyramid levels, finest first (flows[0] is full resolution)
-    level_weights: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25])
+    #: weights of the pyramid levels, finest first (flows[0] is the full-resolution flow). The paper (DDFlow's
+    #: code) computes every loss on the full-resolution flow only: [1.0]. More entries add coarser levels (the
+    #: student's coarse targets are then confidence-weighted)
+    level_weights: list[float] = field(default_factory=lambda: [1.0])
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     #: start every teacher from this checkpoint's weights (e.g. a teacher of the synthetic demo, then adapt it to
     #: your own frames) instead of a seeded random init; a local path or URI, checked like any checkpoint
     init_checkpoint: str | None = None
@@ -124,6 +142,7 @@ class FinetuneConfig(StageConfig):
 
     enabled: bool = False
     data: list[str] = field(default_factory=list)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     semi_supervised: bool = False
     semi_steps: int = 1000
 
@@ -193,22 +212,49 @@ def _preset_demo() -> dict:
     }
 
 
+#: the PWC-Net+ "disrupted" learning rate the paper uses for every stage: 1e-4, decaying to half over each cycle of
+#: 200k iterations, then restarted (our reading of "disrupt the learning rate as suggested by [PWC-Net+]")
+_PAPER_OPTIM = {"lr": 1e-4, "schedule": "disrupted", "cycle_steps": 200000, "cycle_decay": 0.5}
+
+
 def _preset_paper() -> dict:
-    """The paper's settings (for GPU clusters): Adam 1e-4, batch 4, 600k + 600k iterations, KITTI crops."""
+    """The paper's KITTI settings (for GPU clusters): Adam 1e-4 disrupted, batch 4, 320×896 crops; teachers 800k
+    iterations (200k warm-up, no collapse guard: the warm-up does its job), student 600k; supervised fine-tuning
+    1,000k on the official pairs, then 600k with self-annotated raw data; milder geometric augmentation (KITTI)."""
+    kitti_augment = {"max_scale": 0.1, "max_rotation_deg": 1.5, "max_translation": 0.02}
     return {
         "train_data": ["kitti-raw:/data/kitti-raw"],
         "eval_data": ["kitti2015:/data/kitti2015", "kitti2012:/data/kitti2012"],
         "model": {"width": 1.0},
         "teacher": {"steps": 800000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
-                    "warmup_fraction": 0.25, "num_gpus": 1.0, "num_cpus": 4.0},
+                    "warmup_fraction": 0.25, "max_occluded": 1.0, "num_gpus": 1.0, "num_cpus": 4.0,
+                    "augment": kitti_augment, "optim": dict(_PAPER_OPTIM)},
         "labels": {"shard_size": 64, "max_in_flight": 8, "num_gpus": 0.5},
         "student": {"steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
-                    "num_gpus": 1.0, "num_cpus": 4.0},
+                    "num_gpus": 1.0, "num_cpus": 4.0, "optim": dict(_PAPER_OPTIM)},
+        "finetune": {"data": ["kitti2015:/data/kitti2015", "kitti2012:/data/kitti2012"], "steps": 1000000,
+                     "semi_steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000,
+                     "log_every": 100, "num_gpus": 1.0, "num_cpus": 4.0, "augment": kitti_augment,
+                     "optim": dict(_PAPER_OPTIM)},
         "ray": {"address": "auto"},
     }
 
 
-PRESETS = {"tiny": _preset_tiny, "demo": _preset_demo, "paper": _preset_paper}
+def _preset_paper_sintel() -> dict:
+    """The paper's Sintel settings: as ``paper`` with 384×768 crops on Sintel's raw frames, evaluated on the
+    clean and final passes, and the default (stronger) geometric augmentation."""
+    data = _preset_paper()
+    data["train_data"] = ["sintel:/data/sintel?pass=final&raw=1", "sintel:/data/sintel?pass=clean&raw=1"]
+    data["eval_data"] = ["sintel:/data/sintel?pass=clean", "sintel:/data/sintel?pass=final"]
+    for stage in ("teacher", "student", "finetune"):
+        data[stage]["crop"] = [384, 768]
+        data[stage].pop("augment", None)
+    data["finetune"]["data"] = ["sintel:/data/sintel?pass=clean", "sintel:/data/sintel?pass=final"]
+    return data
+
+
+PRESETS = {"tiny": _preset_tiny, "demo": _preset_demo, "paper": _preset_paper,
+           "paper-sintel": _preset_paper_sintel}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -322,6 +368,15 @@ def validate(cfg: Config) -> Config:
     _check(len(t.level_weights) >= 1 and all(w >= 0 for w in t.level_weights), "teacher.level_weights",
            t.level_weights, "a non-empty list of weights >= 0")
     _check(t.keep >= 1, "teacher.keep", t.keep, "at least 1")
+    for name in ("teacher", "finetune"):
+        aug: AugmentConfig = getattr(cfg, name).augment
+        for key in ("flip_prob", "affine_prob", "color_prob"):
+            _check(0 <= getattr(aug, key) <= 1, f"{name}.augment.{key}", getattr(aug, key), "a probability in [0, 1]")
+        _check(0 <= aug.max_scale <= 1, f"{name}.augment.max_scale", aug.max_scale, "in [0, 1]")
+        _check(0 <= aug.max_rotation_deg <= 45, f"{name}.augment.max_rotation_deg", aug.max_rotation_deg,
+               "degrees in [0, 45]")
+        _check(0 <= aug.max_translation <= 0.5, f"{name}.augment.max_translation", aug.max_translation,
+               "a fraction of the frame in [0, 0.5]")
     s = cfg.student
     _check(s.variant in (1, 2), "student.variant", s.variant, "1 (occlusion view) or 2 (confidence view)")
     _check(s.photometric in PHOTOMETRIC, "student.photometric", s.photometric, f"one of {', '.join(PHOTOMETRIC)}")

@@ -8,7 +8,8 @@ import numpy as np
 
 from tasks.baselines import METHODS, classical_flow
 from tasks.errors import ConfigError, DataError
-from tasks.metrics import disparity_metrics, flow_metrics, mean_metrics, occlusion_f1
+from tasks.metrics import (disparity_metrics, disparity_outlier_counts, flow_metrics, flow_outlier_counts,
+                           mean_metrics, occlusion_f1, pooled_percent)
 from tasks.sample import FlowDataset, FlowSample
 
 #: per-sequence columns of the result, in table order ("d1_all" is added for stereo datasets)
@@ -55,6 +56,15 @@ def sequence_metrics(sample: FlowSample, flow: np.ndarray, occ: np.ndarray | Non
     return row
 
 
+def outlier_counts(sample: FlowSample, flow: np.ndarray) -> tuple[str, tuple[int, int]] | None:
+    """("fl_all" or "d1_all", (outliers, pixels)) of one sample, for the dataset's pooled figure."""
+    if sample.disparity is not None:
+        return "d1_all", disparity_outlier_counts(-flow[..., 0], sample.disparity, valid=sample.valid)
+    if sample.flow is not None:
+        return "fl_all", flow_outlier_counts(flow, sample.flow, valid=sample.valid)
+    return None
+
+
 def evaluate(
     dataset: FlowDataset,
     predict: Callable[[FlowSample], Any],
@@ -75,16 +85,23 @@ def evaluate(
 
         indices = tqdm(indices, desc=f"eval {method}", unit="pair")
     rows = []
+    counts: dict[str, list[tuple[int, int]]] = {}
     for i in indices:
         sample = dataset[i]
         flow, occ = _split_prediction(predict(sample), sample)
         rows.append(sequence_metrics(sample, flow, occ))
+        pooled = outlier_counts(sample, flow)
+        if pooled is not None:
+            counts.setdefault(pooled[0], []).append(pooled[1])
     if not rows:
         raise DataError(f"dataset {name!r} is empty: nothing to evaluate")
     if any("d1_all" in r for r in rows):
         for r in rows:
             r.setdefault("d1_all", None)
     mean = mean_metrics(rows)
+    # Fl / D1 of the dataset pool every valid pixel of every image (KITTI devkit); the rows keep each image's own
+    for key, per_image in counts.items():
+        mean[key] = pooled_percent(per_image)
     return {"dataset": name, "method": method, "sequences": rows, "mean": mean}
 
 

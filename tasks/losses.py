@@ -24,7 +24,7 @@ ROBUST_Q = 0.4
 MASK_EPS = 1e-6
 GREY_WEIGHTS = (0.299, 0.587, 0.114)
 CENSUS_MAX_DISTANCE = 3
-PHOTOMETRIC_KINDS = ("census", "ssim", "brightness")
+PHOTOMETRIC_KINDS = ("census", "ssim", "brightness", "brightness+ssim")
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 SMOOTH_BETA = 10.0
@@ -168,7 +168,13 @@ def brightness_loss(img1: torch.Tensor, img2_warped: torch.Tensor, mask: torch.T
     return masked_mean(robust(img1 - img2_warped).mean(dim=1, keepdim=True), mask)
 
 
-_PHOTOMETRIC = {"census": census_loss, "ssim": ssim_loss, "brightness": brightness_loss}
+def brightness_ssim_loss(img1: torch.Tensor, img2_warped: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The paper's "SSIM" ablation row: brightness + SSIM, Lpho = Lbright + Lssim (scalar)."""
+    return brightness_loss(img1, img2_warped, mask) + ssim_loss(img1, img2_warped, mask)
+
+
+_PHOTOMETRIC = {"census": census_loss, "ssim": ssim_loss, "brightness": brightness_loss,
+                "brightness+ssim": brightness_ssim_loss}
 
 
 def check_photometric_kind(kind: str) -> str:
@@ -182,7 +188,8 @@ def check_photometric_kind(kind: str) -> str:
 
 
 def photometric_loss(kind: str, img1: torch.Tensor, img2_warped: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Photometric loss of the given ``kind`` (census | ssim | brightness) over the masked pixels (scalar)."""
+    """Photometric loss of the given ``kind`` (census | ssim | brightness | brightness+ssim) over the masked pixels
+    (scalar)."""
     return _PHOTOMETRIC[check_photometric_kind(kind)](img1, img2_warped, mask)
 
 
@@ -193,7 +200,8 @@ def photometric_loss(kind: str, img1: torch.Tensor, img2_warped: torch.Tensor, m
 def smoothness_loss(flow: torch.Tensor, img: torch.Tensor, *, beta: float = SMOOTH_BETA) -> torch.Tensor:
     """First-order edge-aware smoothness (scalar).
 
-    Lsmo = ½ [mean_p exp(−β|∂x I|)·|∂x w| + mean_p exp(−β|∂y I|)·|∂y w|], with forward differences,
+    Lsmo = mean_p exp(−β|∂x I|)·|∂x w| + mean_p exp(−β|∂y I|)·|∂y w| (the paper's e^{−β|∇I|}ᵀ·|∇w|: the x term
+    *plus* the y term, not their average, so the 0.1 weight is the paper's), with forward differences,
     |∂I| the channel mean of the absolute image difference and |∂w| = |∂u| + |∂v| (summed over the 2 flow
     channels); each mean runs over the B×H×(W−1) (resp. B×(H−1)×W) difference positions. A direction with
     no difference positions (W or H = 1) contributes 0.
@@ -210,7 +218,7 @@ def smoothness_loss(flow: torch.Tensor, img: torch.Tensor, *, beta: float = SMOO
         d_img = (img.narrow(dim, 1, n - 1) - img.narrow(dim, 0, n - 1)).abs().mean(dim=1, keepdim=True)
         d_flow = (flow.narrow(dim, 1, n - 1) - flow.narrow(dim, 0, n - 1)).abs().sum(dim=1, keepdim=True)
         terms.append((torch.exp(-beta * d_img) * d_flow).mean())  # exp(−β|∇I|)ᵀ·|∇w|
-    return 0.5 * (terms[0] + terms[1])
+    return terms[0] + terms[1]
 
 
 # ---------------------------------------------------------------------------------------------------------------

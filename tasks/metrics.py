@@ -40,18 +40,9 @@ def _outlier_percent(err: np.ndarray, mag: np.ndarray, mask: np.ndarray) -> floa
     return float(100.0 * outlier[mask].mean(dtype=np.float64)) if mask.any() else None
 
 
-def flow_metrics(
-    pred: np.ndarray,
-    gt: np.ndarray,
-    *,
-    valid: np.ndarray | None = None,
-    occ: np.ndarray | None = None,
-) -> dict[str, float | None]:
-    """EPE over valid / non-occluded / occluded pixels and Fl (%); None where not computable.
-
-    Pixels with non-finite or Middlebury-unknown GT are always excluded. ``epe_noc`` / ``epe_occ`` are None when
-    ``occ`` is None (or when the corresponding set of pixels is empty).
-    """
+def _flow_errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None,
+                 occ: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """(EPE per pixel, |w_gt| per pixel, evaluated mask, occ mask) of a flow against its GT; ValueError on shapes."""
     pred = np.asarray(pred, dtype=np.float32)
     gt = np.asarray(gt, dtype=np.float32)
     if pred.shape != gt.shape or gt.ndim != 3 or gt.shape[2] != 2:
@@ -66,12 +57,49 @@ def flow_metrics(
     # EPE = ‖w − w_gt‖₂ per pixel
     err = np.sqrt(((pred - gt_safe) ** 2).sum(axis=-1))
     mag = np.sqrt((gt_safe**2).sum(axis=-1))
+    return err, mag, mask, occ
+
+
+def flow_metrics(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    *,
+    valid: np.ndarray | None = None,
+    occ: np.ndarray | None = None,
+) -> dict[str, float | None]:
+    """EPE over valid / non-occluded / occluded pixels and Fl (%); None where not computable.
+
+    Pixels with non-finite or Middlebury-unknown GT are always excluded. ``epe_noc`` / ``epe_occ`` are None when
+    ``occ`` is None (or when the corresponding set of pixels is empty).
+    """
+    err, mag, mask, occ = _flow_errors(pred, gt, valid, occ)
     return {
         "epe_all": _mean(err, mask),
         "epe_noc": None if occ is None else _mean(err, mask & ~occ),
         "epe_occ": None if occ is None else _mean(err, mask & occ),
         "fl_all": _outlier_percent(err, mag, mask),
     }
+
+
+def outlier_counts(err: np.ndarray, mag: np.ndarray, mask: np.ndarray) -> tuple[int, int]:
+    """(outlier pixels, evaluated pixels) of one image: the counts a dataset's pooled Fl / D1 adds up."""
+    outlier = (err > OUTLIER_ABS_PX) & (err > OUTLIER_REL * mag)
+    return int(np.count_nonzero(outlier & mask)), int(np.count_nonzero(mask))
+
+
+def flow_outlier_counts(pred: np.ndarray, gt: np.ndarray, *, valid: np.ndarray | None = None) -> tuple[int, int]:
+    """Fl's (outliers, pixels) of one flow image, as the KITTI devkit accumulates them over a dataset."""
+    err, mag, mask, _ = _flow_errors(pred, gt, valid)
+    return outlier_counts(err, mag, mask)
+
+
+def pooled_percent(counts: Iterable[tuple[int, int]]) -> float | None:
+    """Fl (or D1) of a dataset, pooled over all its valid pixels: 100·Σ outliers / Σ pixels (KITTI devkit), not
+    the mean of per-image percentages; None when no pixel was evaluated."""
+    outliers = pixels = 0
+    for o, n in counts:
+        outliers, pixels = outliers + o, pixels + n
+    return 100.0 * outliers / pixels if pixels else None
 
 
 def occlusion_f1(pred_occ: np.ndarray, gt_occ: np.ndarray, *, valid: np.ndarray | None = None) -> float | None:
@@ -102,6 +130,13 @@ def disparity_metrics(
     pred_disp: np.ndarray, gt_disp: np.ndarray, *, valid: np.ndarray | None = None
 ) -> dict[str, float | None]:
     """Stereo EPE (mean |d − d_gt|) and D1 (%: error > 3 px and > 5 % of d_gt); unknown GT (inf/NaN) excluded."""
+    err, mag, mask = _disparity_errors(pred_disp, gt_disp, valid)
+    return {"epe": _mean(err, mask), "d1_all": _outlier_percent(err, mag, mask)}
+
+
+def _disparity_errors(pred_disp: np.ndarray, gt_disp: np.ndarray,
+                      valid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(|d − d_gt| per pixel, |d_gt| per pixel, evaluated mask); unknown GT (inf/NaN) excluded."""
     pred = np.asarray(pred_disp, dtype=np.float32)
     gt = np.asarray(gt_disp, dtype=np.float32)
     if pred.shape != gt.shape or gt.ndim != 2:
@@ -111,8 +146,13 @@ def disparity_metrics(
     if valid is not None:
         mask &= valid
     gt_safe = np.where(mask, gt, 0.0)
-    err = np.abs(pred - gt_safe)
-    return {"epe": _mean(err, mask), "d1_all": _outlier_percent(err, np.abs(gt_safe), mask)}
+    return np.abs(pred - gt_safe), np.abs(gt_safe), mask
+
+
+def disparity_outlier_counts(pred_disp: np.ndarray, gt_disp: np.ndarray, *,
+                             valid: np.ndarray | None = None) -> tuple[int, int]:
+    """D1's (outliers, pixels) of one disparity image."""
+    return outlier_counts(*_disparity_errors(pred_disp, gt_disp, valid))
 
 
 def mean_metrics(rows: Iterable[Mapping[str, object]]) -> dict[str, float | None]:

@@ -15,18 +15,24 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from tasks import losses
 from tasks.batching import ConcatPairs, collate, item_rng, sample_indices
-from tasks.config import Config, StageConfig, TransformConfig, config_hash
+from tasks.config import AugmentConfig, Config, FinetuneConfig, TransformConfig, config_hash
 from tasks.datasets import open_dataset
 from tasks.errors import ConfigError, DataError
 from tasks.occlusion import fb_occlusion
-from tasks.train import (Progress, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
-                         resize_to_at_least, seed_everything, train)
+from tasks.train import (Progress, TrainResult, build_stage_model, choose_device, confidence_weighted_downsample,
+                         predict_pair, resize_to_at_least, seed_everything, train)
 from tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
                               SuperpixelNoise, standard_augmentations)
+
+
+def stage_augmentations(crop: tuple[int, int], aug: AugmentConfig) -> Compose:
+    """Stage 1 / fine-tuning augmentation of the config (flip, zoom-in affine, crop, colour)."""
+    return standard_augmentations(crop, flip=aug.flip_prob, affine=aug.affine_prob, max_scale=aug.max_scale,
+                                  max_rotation_deg=aug.max_rotation_deg, max_translation=aug.max_translation,
+                                  color=aug.color_prob)
 
 
 def open_training_data(specs: Sequence[str]) -> ConcatPairs:
@@ -52,7 +58,7 @@ class TeacherObjective:
         self.cfg, self.data, self.seed = cfg, data, seed
         t = cfg.teacher
         self.crop = tuple(t.crop)
-        self.augment = standard_augmentations(self.crop)
+        self.augment = stage_augmentations(self.crop, t.augment)
         self.warmup_steps = int(round(t.warmup_fraction * t.steps))
 
     def make_batch(self, step: int) -> dict[str, torch.Tensor]:
@@ -255,16 +261,16 @@ class StudentObjective:
             # L2_2 = Ldis + 0.1·Lsmo, Ldis = Σψ(wᵀ − w̃)·Mᵀ/ΣMᵀ, both directions
             dis = (losses.distillation_loss(fw[0], batch["flow_fw"], batch["conf_fw"])
                    + losses.distillation_loss(bw[0], batch["flow_bw"], batch["conf_bw"]))
-            # the same at the coarser pyramid levels the network predicts (weights as the teacher's)
+            # optional coarser levels (teacher.level_weights[1:]; the paper's default is full resolution only):
+            # confidence-weighted targets, w_k = area(w·M)/area(M), never averages over unconfident pixels
             for level, weight in enumerate(self.cfg.teacher.level_weights[1:], start=1):
                 if level >= len(fw):
                     break
                 size = tuple(fw[level].shape[-2:])
-                conf_fw = F.interpolate(batch["conf_fw"], size=size, mode="area")
-                conf_bw = F.interpolate(batch["conf_bw"], size=size, mode="area")
-                dis = dis + weight * (
-                    losses.distillation_loss(fw[level], downsample_flow(batch["flow_fw"], size), conf_fw)
-                    + losses.distillation_loss(bw[level], downsample_flow(batch["flow_bw"], size), conf_bw))
+                target_fw, conf_fw = confidence_weighted_downsample(batch["flow_fw"], batch["conf_fw"], size)
+                target_bw, conf_bw = confidence_weighted_downsample(batch["flow_bw"], batch["conf_bw"], size)
+                dis = dis + weight * (losses.distillation_loss(fw[level], target_fw, conf_fw)
+                                      + losses.distillation_loss(bw[level], target_bw, conf_bw))
             total = dis + s.smooth_weight * smooth
             return total, {"dis": float(dis.detach()), "smooth": float(smooth.detach())}
         # Variant 1: L2_1 = Lpho + Locc + 0.1·Lsmo; Locc over O' = clip(Õ − Oᵀ, 0, 1)
@@ -313,11 +319,11 @@ class SupervisedObjective:
     name = "finetune"
     input_norm = "standardize"
 
-    def __init__(self, stage: StageConfig, labelled: ConcatPairs, *, seed: int,
+    def __init__(self, stage: FinetuneConfig, labelled: ConcatPairs, *, seed: int,
                  self_annotated: ShardStream | None = None):
         self.stage, self.labelled, self.seed, self.extra = stage, labelled, seed, self_annotated
         self.crop = tuple(stage.crop)
-        self.augment = standard_augmentations(self.crop)
+        self.augment = stage_augmentations(self.crop, stage.augment)
         n1 = len(labelled)
         n2 = len(self_annotated) if self_annotated is not None else 0
         self.repeat = max(1, round(n2 / n1)) if n2 else 1

@@ -314,3 +314,16 @@ def downsample_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     out = F.interpolate(flow, size=size, mode="area")
     scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
     return out * scale
+
+
+def confidence_weighted_downsample(flow: torch.Tensor, conf: torch.Tensor,
+                                   size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A pseudo-label at a coarser level: w_k = area(w·M) / area(M) (only confident pixels vote, vectors rescaled
+    to the new pixel units) and M_k = [area(M) ≥ ½], binary as the paper's M; B×2×h×w and B×1×h×w."""
+    if flow.dim() != 4 or flow.shape[1] != 2 or conf.shape != (flow.shape[0], 1, *flow.shape[2:]):
+        raise ValueError(f"flow must be B×2×H×W and conf B×1×H×W of the same B, H, W; got {tuple(flow.shape)} and "
+                         f"{tuple(conf.shape)}")
+    share = F.interpolate(conf, size=size, mode="area")                       # area(M)
+    weighted = downsample_flow(flow * conf, size)                             # area(w·M), rescaled
+    return weighted / share.clamp_min(1e-6), (share >= 0.5).to(conf.dtype)
+

@@ -462,13 +462,22 @@ def challenging_transforms(crop_size: int | tuple[int, int], *, affine: bool = T
     return Compose(steps)
 
 
-def standard_augmentations(crop_size: int | tuple[int, int], *, flip: bool = True, color: bool = True) -> Compose:
-    """Stage 1 / supervised training: horizontal flip, random crop and mild colour jitter."""
+def standard_augmentations(crop_size: int | tuple[int, int], *, flip: float = 0.5, affine: float = 0.0,
+                           max_scale: float = 0.15, max_rotation_deg: float = 3.0, max_translation: float = 0.03,
+                           color: float = 1.0) -> Compose:
+    """Stage 1 / supervised training: horizontal flip, a zoom-in affine (scale, rotation, translation) with
+    probability ``affine``, random crop, mild colour jitter (the paper augments both kinds of training)."""
     steps: list[Transform] = []
-    if flip:
-        steps.append(RandomFlip(horizontal=0.5, vertical=0.0))
+    if flip > 0:
+        steps.append(RandomFlip(horizontal=flip, vertical=0.0))
+    if affine > 0:
+        # zoom in (scale ≥ 1) so that little of the output samples outside the frame
+        steps.append(RandomApply(RandomAffine(scale=(1.0, 1.0 + max_scale), stretch=(1.0, 1.0),
+                                              rotation=max_rotation_deg, translation=max_translation,
+                                              relative_scale=(0.99, 1.01), relative_rotation=0.5 * max_rotation_deg,
+                                              relative_translation=0.5 * max_translation), p=affine))
     steps.append(RandomCrop(crop_size))
-    if color:
-        steps.append(ColorJitter(brightness=(0.8, 1.25), contrast=(0.8, 1.2), saturation=(0.8, 1.2), hue=0.03,
-                                 gamma=(0.9, 1.1), per_frame=0.01))
+    if color > 0:
+        steps.append(RandomApply(ColorJitter(brightness=(0.8, 1.25), contrast=(0.8, 1.2), saturation=(0.8, 1.2),
+                                             hue=0.03, gamma=(0.9, 1.1), per_frame=0.01), p=color))
     return Compose(steps)

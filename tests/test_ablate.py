@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+import yaml
 
 from orchestrator.ablate import ROWS
 from orchestrator.cli import main as cli
@@ -32,7 +33,11 @@ def test_ablation_trains_every_row_and_reruns_nothing(ray_session, tmp_path):
         assert math.isfinite(r["epe_all"]) and r["epe_all"] > 0, name
         assert r["model"] == ROWS[name][3]
     # rows that are the same model report the same numbers; the others are different runs
-    assert rows["+ smoothness"]["epe_all"] == rows["photometric: census"]["epe_all"]
+    # the photometric ablation has no smoothness term: its census row is the '+ occlusion handling' teacher
+    assert rows["+ occlusion handling"]["epe_all"] == rows["photometric: census"]["epe_all"]
+    assert rows["+ smoothness"]["epe_all"] != rows["photometric: census"]["epe_all"]
+    cfg = yaml.safe_load((root / "brightness-ssim" / "config.yaml").read_text())
+    assert cfg["teacher"]["photometric"] == "brightness+ssim" and cfg["teacher"]["smooth_weight"] == 0
     assert rows["no occlusion handling"]["epe_all"] != rows["+ occlusion handling"]["epe_all"]
     # '+ data distillation' labels with a copy of the base run's teacher t0, not a retrained one
     base = ckpt.load_model_weights(ckpt.latest_valid_checkpoint(root / "base" / "teachers" / "t0")[1])[0]

@@ -107,6 +107,26 @@ def test_evaluate_rows_mean_and_occ_f1():
     assert "   -" in lines[4] and "2.500" in lines[-1] and "0.667" in lines[3]
 
 
+def test_dataset_fl_pools_the_pixels_of_all_images_as_the_kitti_devkit():
+    """A 2×3 image with 3 of 6 outliers (50 %) and a 4×6 one with none (0 %): the mean of the percentages is 25 %,
+    the devkit's pooled Fl is 3 / 30 = 10 %; each row keeps its own."""
+    small = _labelled_sample("small", occ=False)
+    big_gt = np.zeros((4, 6, 2), np.float32)
+    big_img = np.zeros((4, 6, 3), np.float32)
+    big = FlowSample("big", "tiny", big_img, big_img, flow=big_gt, valid=np.ones((4, 6), bool))
+
+    def predict(sample):
+        if sample.sample_id == "small":
+            pred = np.tile(np.float32([1.0, 0.0]), (2, 3, 1))
+            pred[0, :, 0] = 10.0  # 3 outliers: error 9 px > 3 px and > 5 % of |w_gt| = 1
+            return pred
+        return np.zeros((4, 6, 2), np.float32)
+
+    res = evaluate(TinySet([small, big]), predict, method="m")
+    assert [r["fl_all"] for r in res["sequences"]] == [pytest.approx(50.0), pytest.approx(0.0)]
+    assert res["mean"]["fl_all"] == pytest.approx(10.0)
+
+
 def test_evaluate_disparity_rows():
     disp = np.array([[10.0, np.inf], [20.0, 4.0]], np.float32)
     flow = np.stack([np.where(np.isfinite(disp), -disp, 0), np.zeros_like(disp)], -1).astype(np.float32)

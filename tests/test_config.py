@@ -87,3 +87,26 @@ def test_exponent_without_dot_is_a_float(tmp_path):
     assert load_config(file=path).student.optim.lr == pytest.approx(2e-4)
     with pytest.raises(ConfigError, match="expected float"):
         load_config(preset="tiny", overrides=["teacher.optim.lr=fast"])
+
+
+def test_paper_presets_carry_the_papers_settings():
+    kitti, sintel = load_config(preset="paper"), load_config(preset="paper-sintel")
+    for cfg in (kitti, sintel):
+        for stage in (cfg.teacher, cfg.student, cfg.finetune):
+            assert stage.optim.schedule == "disrupted" and stage.optim.lr == 1e-4 and stage.batch_size == 4
+        assert cfg.teacher.max_occluded == 1.0  # no collapse guard: the 200k warm-up does its job
+        assert (cfg.teacher.steps, cfg.student.steps, cfg.finetune.steps, cfg.finetune.semi_steps) == \
+            (800000, 600000, 1000000, 600000)
+        assert cfg.teacher.level_weights == [1.0]  # every loss on the full-resolution flow, as DDFlow
+    assert kitti.teacher.crop == [320, 896] and sintel.teacher.crop == [384, 768] == sintel.student.crop
+    # milder geometric augmentation on KITTI than on Sintel
+    assert kitti.teacher.augment.max_scale < sintel.teacher.augment.max_scale
+    assert kitti.teacher.augment.max_rotation_deg < sintel.teacher.augment.max_rotation_deg
+    assert all(s.startswith("sintel:") for s in sintel.train_data + sintel.eval_data + sintel.finetune.data)
+
+
+def test_augment_ranges_are_checked():
+    with pytest.raises(ConfigError, match=r"teacher\.augment\.affine_prob"):
+        load_config(preset="tiny", overrides=["teacher.augment.affine_prob=1.5"])
+    with pytest.raises(ConfigError, match=r"finetune\.augment\.max_rotation_deg"):
+        load_config(preset="tiny", overrides=["finetune.augment.max_rotation_deg=90"])

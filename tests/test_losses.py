@@ -110,7 +110,7 @@ def smooth_ref(flow: np.ndarray, img: np.ndarray, beta: float = 10.0) -> float:
                     gw = np.sum(np.abs(flow[b, :, y + 1, x] - flow[b, :, y, x]))
                     sy += np.exp(-beta * gi) * gw
                     ny += 1
-    return 0.5 * (sx / nx + sy / ny)
+    return sx / nx + sy / ny  # the paper's sum of the x and y terms
 
 
 def masked_flow_ref(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> float:
@@ -229,6 +229,17 @@ def test_smoothness_matches_reference():
     img = rng.uniform(size=(B, 3, H, W)) * 0.3
     assert smoothness_loss(_t(flow), _t(img)).item() == pytest.approx(smooth_ref(flow, img), rel=1e-9)
     assert smoothness_loss(_t(flow), _t(img), beta=3.0).item() == pytest.approx(smooth_ref(flow, img, 3.0), rel=1e-9)
+
+
+def test_smoothness_sums_the_x_and_y_terms_by_hand():
+    """Flow u = x on a flat image: |∂x u| = 1 at every x-difference, 0 in y, so Lsmo = 1 + 0 (an average gave ½);
+    adding v = y gives 1 + 1 = 2."""
+    img = np.zeros((1, 3, 4, 5))
+    y, x = np.mgrid[0:4, 0:5].astype(np.float64)
+    flow = np.stack([x, np.zeros_like(x)])[None]
+    assert smoothness_loss(_t(flow), _t(img)).item() == pytest.approx(1.0)
+    flow = np.stack([x, y])[None]
+    assert smoothness_loss(_t(flow), _t(img)).item() == pytest.approx(2.0)
 
 
 def test_smoothness_of_constant_flow_is_zero_and_edges_discount():
@@ -419,3 +430,30 @@ def test_collapse_guard_drops_the_mask_of_an_all_occluded_sample():
     warmup, _ = teacher_loss(img1, img2, flow, flow, smooth_weight=0.0, use_occlusion=False)
     assert float(unguarded) == 0.0
     assert torch.allclose(guarded_loss, warmup)
+
+
+def test_brightness_ssim_is_the_sum_of_both_losses():
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(1, 3, 12, 14, generator=g), torch.rand(1, 3, 12, 14, generator=g)
+    mask = torch.ones(1, 1, 12, 14)
+    both = photometric_loss("brightness+ssim", a, b, mask)
+    assert both.item() == pytest.approx((brightness_loss(a, b, mask) + ssim_loss(a, b, mask)).item(), rel=1e-6)
+    assert both.item() > max(brightness_loss(a, b, mask).item(), ssim_loss(a, b, mask).item())
+
+
+
+def test_coarse_student_targets_are_confidence_weighted():
+    """A 2×2 block with flows 4, 4, 4 (confident) and 100 (unconfident) downsamples to 4·½ = 2 px at half resolution
+    (an area average over all four would give 14.25·½); a block with one confident pixel of four is unconfident."""
+    from tasks.train import confidence_weighted_downsample
+
+    flow = torch.full((1, 2, 2, 4), 4.0)
+    flow[0, :, 1, 1] = 100.0
+    conf = torch.ones(1, 1, 2, 4)
+    conf[0, 0, 1, 1] = 0.0
+    conf[0, 0, :, 2:] = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    target, m = confidence_weighted_downsample(flow, conf, (1, 2))
+    assert target[0, :, 0, 0].tolist() == pytest.approx([2.0, 2.0])
+    assert m[0, 0, 0].tolist() == [1.0, 0.0]
+    with pytest.raises(ValueError, match=r"\(1, 2, 2, 4\).*\(1, 2, 2, 4\)"):
+        confidence_weighted_downsample(flow, flow, (1, 2))
