@@ -1,5 +1,8 @@
 """Evaluation stage of the driver: teacher0, the ensemble, the student and the fine-tuned model on every benchmark,
-cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the flow pictures of the report."""
+cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the flow pictures of the report.
+
+The teachers are also reported as the paper reports them: each of the ensemble's members (2 teachers × 5
+checkpoints = 10 models) evaluated on its own, as mean ± std over the members (model ``teachers``)."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ import time
 import numpy as np
 import torch
 
+from orchestrator.members import ensemble_members
 from orchestrator.progress import ProgressBoard
 from orchestrator.report import figure_name
 from orchestrator.rundir import RunDirectory
@@ -19,8 +23,6 @@ from tasks.errors import DistillFlowError
 
 def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
     """{model name: checkpoint paths} for the models the run has (ensemble = all members)."""
-    from orchestrator.driver import ensemble_members
-
     out: dict[str, list[str]] = {}
     t0 = ckpt.latest_valid_checkpoint(run.teacher_dir(0))
     if t0 is not None:
@@ -45,6 +47,17 @@ def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
     return FlowPredictor(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
 
 
+def member_summary(results: list[dict]) -> dict:
+    """The ``teachers`` row from each member's own result: per metric the mean and the (population) std over the
+    members of their dataset means, and the members' count; a metric a member lacks is left out of both."""
+    mean, std = {}, {}
+    for key in dict.fromkeys(k for r in results for k in r["mean"]):
+        values = [float(r["mean"][key]) for r in results if r["mean"].get(key) is not None]
+        mean[key] = float(np.mean(values)) if values else None
+        std[key] = float(np.std(values)) if values else None
+    return {"mean": mean, "std": std, "members": len(results)}
+
+
 def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
     """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}."""
     from tasks.datasets import open_dataset
@@ -61,22 +74,33 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
     predictors: dict = {}
     for spec in cfg.eval_data:
         dataset = None
-        for name, paths in models.items():
+
+        def result_of(name: str, paths: list[str]) -> dict:
+            nonlocal dataset, computed, reused
             key = f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
             if key in cache:
                 reused += 1
-                result = cache[key]
-            else:
-                dataset = dataset or open_dataset(spec)
-                predictors.setdefault(name, _predictor(name, paths, cfg, device))
-                t0 = time.perf_counter()
-                result = evaluate(dataset, predictors[name], method=name)
-                result["wall_s"] = round(time.perf_counter() - t0, 2)
-                cache[key] = result
-                run.write_text(cache_path, json.dumps(cache))
-                computed += 1
+                return cache[key]
+            dataset = dataset or open_dataset(spec)
+            predictor = predictors.get(name) or _predictor(name, paths, cfg, device)
+            if name in models:
+                predictors[name] = predictor
+            t0 = time.perf_counter()
+            result = evaluate(dataset, predictor, method=name)
+            result["wall_s"] = round(time.perf_counter() - t0, 2)
+            cache[key] = result
+            run.write_text(cache_path, json.dumps(cache))
+            computed += 1
+            return result
+
+        for name, paths in models.items():
+            result = result_of(name, paths)
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
                             "sequences": result["sequences"]})
+            if name == "ensemble" and len(paths) > 1:
+                # the paper's teachers: every member on its own, mean ± std over the members
+                members = [result_of("member", [p]) for p in paths]
+                results.append({"dataset": spec, "model": "teachers", **member_summary(members)})
         if dataset is not None or not run.is_file(run.path("vis", figure_name(spec))):
             dataset = dataset or open_dataset(spec)
             for name, paths in models.items():

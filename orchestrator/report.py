@@ -12,12 +12,20 @@ def figure_name(spec: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:60] + ".png"
 
 
-def _cell(value) -> str:
-    return "-" if value is None else f"{float(value):.3f}"
+def _cell(value, std=None) -> str:
+    """3 decimals, '-' for None, 'mean ± std' where a std is given."""
+    if value is None:
+        return "-"
+    return f"{float(value):.3f}" + ("" if std is None else f" ± {float(std):.3f}")
+
+
+def _model_name(row: dict) -> str:
+    return f"{row['model']} ({row['members']} members)" if "members" in row else row["model"]
 
 
 def _rows(report: dict) -> list[list[str]]:
-    return [[r["dataset"], r["model"], *(_cell(r["mean"].get(c)) for c in COLUMNS)] for r in report["results"]]
+    return [[r["dataset"], _model_name(r), *(_cell(r["mean"].get(c), r.get("std", {}).get(c)) for c in COLUMNS)]
+            for r in report["results"]]
 
 
 def results_table(report: dict) -> str:

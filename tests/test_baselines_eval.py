@@ -190,3 +190,16 @@ def test_farneback_on_two_real_pairs(real_data):
         sub = TinySet([ds[i]], name=spec)
         row = evaluate(sub, lambda s: classical_flow("farneback", s.img1, s.img2), method="farneback")["sequences"][0]
         assert row["epe_all"] == pytest.approx(REFERENCE[name][2], rel=0.10), name
+
+
+def test_teachers_row_is_mean_and_std_over_the_members():
+    from orchestrator.evaluation import member_summary
+    from orchestrator.report import _rows
+
+    members = [{"mean": {"epe_all": v, "epe_occ": None if k == 0 else 2.0 * v}} for k, v in enumerate([1.0, 2.0, 3.0])]
+    row = member_summary(members)
+    assert row["members"] == 3
+    assert row["mean"]["epe_all"] == pytest.approx(2.0) and row["std"]["epe_all"] == pytest.approx(np.std([1, 2, 3]))
+    assert row["mean"]["epe_occ"] == pytest.approx(5.0) and row["std"]["epe_occ"] == pytest.approx(1.0)
+    cells = _rows({"results": [{"dataset": "d", "model": "teachers", **row}]})[0]
+    assert cells[1] == "teachers (3 members)" and cells[2] == "2.000 ± 0.816"

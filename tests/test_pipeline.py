@@ -57,7 +57,10 @@ def test_tiny_run_leaves_every_artifact(tiny_run):
     assert ckpt.list_checkpoints(tiny_run / "student")
     report = _report(tiny_run)
     models = {r["model"] for r in report["results"]}
-    assert {"teacher0", "ensemble", "student"} <= models
+    assert {"teacher0", "ensemble", "student", "teachers"} <= models
+    teachers = next(r for r in report["results"] if r["model"] == "teachers")  # the paper's 2 × 5 models
+    assert teachers["members"] == 10 and teachers["std"]["epe_all"] >= 0
+    assert "teachers (10 members)" in (tiny_run / "report.md").read_text()
     for r in report["results"]:
         assert r["mean"]["epe_all"] > 0 and r["mean"]["epe_occ"] is not None
     assert (tiny_run / "report.md").read_text().count("| synthetic") == len(report["results"])
