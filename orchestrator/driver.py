@@ -20,7 +20,7 @@ import time
 
 import ray
 
-from orchestrator import actors
+from orchestrator import actors, ddp
 from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
@@ -230,12 +230,11 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
         if status == "reused":
             info[f"t{i}"] = {"status": "reused", "steps": cfg.teacher.steps}
             continue
-        actor = actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
-                                            name=None).remote(to_dict(cfg), i, out, init)
+        actor = ddp.teacher_actor(cfg, i, out, init)  # one actor, or a Ray Train job of teacher.workers
         running[f"{label}t{i}"] = actor
         refs[f"{label}t{i}"] = actor.train.remote()
         board.add(f"{label}t{i}", total=cfg.teacher.steps, desc=f"teacher {label}t{i}")
-        info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained"}
+        info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained", "workers": cfg.teacher.workers}
     return info, running, refs
 
 
@@ -360,8 +359,8 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 # Stage 2: the student actor
 
 def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, method: str, *call_args) -> dict:
-    actor = actors.StudentActor.options(num_cpus=cfg.student.num_cpus,
-                                        num_gpus=cfg.student.num_gpus).remote(to_dict(cfg))
+    # stage 2 on student.workers (a Ray Train job when > 1); fine-tuning in one actor
+    actor = ddp.student_actor(cfg, workers=cfg.student.workers if method == "train" else 1)
     board.add(name, total=total, desc=name)
     try:
         return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]
@@ -415,6 +414,7 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, out,
                              expected, None, shard_sha256)
     return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
+            "workers": cfg.student.workers,
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
 

@@ -56,9 +56,12 @@ class StageConfig:
     keep: int = 5
     log_every: int = 10
     optim: OptimConfig = field(default_factory=OptimConfig)
-    #: resources of the Ray actor that runs this stage
+    #: resources of the Ray actor that runs this stage (of each worker when ``workers`` > 1)
     num_cpus: float = 1.0
     num_gpus: float = 0.0
+    #: data-parallel workers (teacher and student): 1 = one actor; N > 1 = a Ray Train job of N DDP workers that
+    #: split each step's ``batch_size`` samples (the global batch) in N equal shares (orchestrator/ddp.py)
+    workers: int = 1
 
 
 @dataclass
@@ -314,6 +317,11 @@ def validate(cfg: Config) -> Config:
         _check(stage.optim.cycle_steps >= 1, f"{name}.optim.cycle_steps", stage.optim.cycle_steps, ">= 1")
         _check(stage.num_cpus > 0, f"{name}.num_cpus", stage.num_cpus, "> 0")
         _check(stage.num_gpus >= 0, f"{name}.num_gpus", stage.num_gpus, ">= 0")
+        _check(stage.workers >= 1 and stage.batch_size % stage.workers == 0, f"{name}.workers", stage.workers,
+               f"at least 1 and a divisor of {name}.batch_size = {stage.batch_size} (the global batch is split "
+               f"in equal shares)")
+    _check(cfg.finetune.workers == 1, "finetune.workers", cfg.finetune.workers,
+           "1 (fine-tuning runs in one actor; teacher.workers and student.workers can be larger)")
     t = cfg.teacher
     _check(t.count >= 1, "teacher.count", t.count, "at least 1")
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
@@ -408,7 +416,7 @@ def dump_yaml(cfg: Config) -> str:
 #: trains only the new one), resources
 _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
 for _stage in ("teacher", "student", "finetune"):
-    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every")}
+    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "workers")}
 _UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
 
 

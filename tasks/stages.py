@@ -23,7 +23,7 @@ from tasks.config import Config, StageConfig, TransformConfig, config_hash
 from tasks.datasets import open_dataset
 from tasks.errors import ConfigError, DataError
 from tasks.occlusion import fb_occlusion
-from tasks.train import (Progress, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
+from tasks.train import (ALONE, Progress, Replicas, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
                          resize_to_at_least, seed_everything, train)
 from tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
                               SuperpixelNoise, standard_augmentations)
@@ -55,11 +55,12 @@ class TeacherObjective:
         self.augment = standard_augmentations(self.crop)
         self.warmup_steps = int(round(t.warmup_fraction * t.steps))
 
-    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+    def make_batch(self, step: int, *, slots: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
+        """The batch of ``step``, or only its global ``slots`` (one data-parallel replica's share)."""
         idx = sample_indices(step, batch_size=self.cfg.teacher.batch_size, n=len(self.data), seed=self.seed)
         items = []
-        for slot, i in enumerate(idx):
-            s = self.data.images(i)
+        for slot in slots if slots is not None else range(len(idx)):
+            s = self.data.images(idx[slot])
             d = resize_to_at_least({"img1": s.img1, "img2": s.img2}, self.crop)
             d = self.augment(d, item_rng(seed=self.seed, step=step, slot=slot))
             items.append({"img1": d["img1"], "img2": d["img2"]})
@@ -109,9 +110,9 @@ def load_init_weights(cfg: Config, path: str | Path) -> dict:
 
 def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | Path | None = None,
                   on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
-                  warn: Callable[[str], None] | None = None) -> TrainResult:
+                  warn: Callable[[str], None] | None = None, replicas: Replicas = ALONE) -> TrainResult:
     """Train (or resume) teacher ``index`` into ``out_dir``; ``init``: where ``teacher.init_checkpoint`` is read
-    (a run's pinned copy of it; default the configured path)."""
+    (a run's pinned copy of it; default the configured path); ``replicas``: this process's data-parallel share."""
     seed = teacher_seed(cfg, index)
     seed_everything(seed)
     model = build_stage_model(cfg)
@@ -122,7 +123,8 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | P
     source = init or cfg.teacher.init_checkpoint
     init_state = load_init_weights(cfg, source) if cfg.teacher.init_checkpoint else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
-                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
+                 replicas=replicas)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -233,10 +235,11 @@ class StudentObjective:
         self.crop = tuple(s.crop)
         self.transform = student_transforms(self.crop, s.transforms)
 
-    def make_batch(self, step: int) -> dict[str, torch.Tensor]:
+    def make_batch(self, step: int, *, slots: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
+        """The batch of ``step``, or only its global ``slots`` (one data-parallel replica's share)."""
         b = self.cfg.student.batch_size
         items = []
-        for slot in range(b):
+        for slot in slots if slots is not None else range(b):
             row = self.stream.row(step * b + slot)
             d = {k: row[k] for k in ("img1", "img2", "flow_fw", "flow_bw")}
             d["conf_fw"] = row["conf_fw"].astype(np.float32)
@@ -283,10 +286,11 @@ class StudentObjective:
 def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoint: str | Path | None,
                   out_dir: str | Path, *, stage_hash: str | None = None, on_progress: Callable[[Progress], None] | None = None,
                   stop_after: int | None = None, warn: Callable[[str], None] | None = None,
-                  shard_sha256: Sequence[str] | None = None) -> TrainResult:
+                  shard_sha256: Sequence[str] | None = None, replicas: Replicas = ALONE) -> TrainResult:
     """Train (or resume) the student from the shards, starting from a teacher checkpoint's weights.
 
     ``shard_sha256`` (the label manifest's hashes): every shard read is checked against it (DataError if changed).
+    ``replicas``: this process's data-parallel share.
     """
     seed = cfg.seed * 1000 + 500
     seed_everything(seed)
@@ -297,7 +301,8 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
              "config_hash": stage_hash or config_hash(cfg, section="student"),
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
     return train(objective, model, cfg.student, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
-                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
+                 replicas=replicas)
 
 
 # ---------------------------------------------------------------------------------------------------------------

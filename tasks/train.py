@@ -8,6 +8,7 @@ thread count).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -122,6 +123,41 @@ class TrainResult:
     wall_s: float
     data_wait_s: float
     skipped_steps: int
+    #: seconds in the step loop alone (no model build, data opening or resume): loop_s / steps run = a step's time
+    loop_s: float = 0.0
+
+
+@dataclass
+class Replicas:
+    """This process's part in a data-parallel stage (default: it trains alone, as one actor).
+
+    Step ``s`` trains on the global batch of ``batch_size`` samples that :mod:`tasks.batching` names for ``s``;
+    replica ``rank`` of ``size`` builds only its equal share of it, slots ``rank·b/size … (rank+1)·b/size − 1``,
+    each with the augmentation draws of its global slot, so any ``size`` sees the same data at every step. The
+    orchestrator supplies ``wrap`` (the model as one replica whose backward averages gradients with the others',
+    e.g. DDP) and ``all_true`` (True on every replica iff the flag is True on all of them). Only rank 0 writes
+    the stage folder (checkpoints, ``state.json``); every replica reads it to resume.
+    """
+
+    rank: int = 0
+    size: int = 1
+    wrap: Callable[[torch.nn.Module], torch.nn.Module] | None = None
+    all_true: Callable[[bool], bool] | None = None
+
+    @property
+    def writer(self) -> bool:
+        """Whether this replica writes checkpoints and state (rank 0)."""
+        return self.rank == 0
+
+    def slots(self, batch_size: int) -> range:
+        """The global batch slots this replica trains on."""
+        if batch_size % self.size:
+            raise ValueError(f"a global batch of {batch_size} cannot be split into {self.size} equal shares")
+        share = batch_size // self.size
+        return range(self.rank * share, (self.rank + 1) * share)
+
+
+ALONE = Replicas()
 
 
 def _params_finite(model: torch.nn.Module) -> bool:
@@ -165,19 +201,22 @@ def read_state(out_dir) -> dict | None:
 def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, out_dir: str | Path, seed: int,
           device: torch.device, extra: dict, init_state: dict | None = None,
           on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
-          warn: Callable[[str], None] | None = None) -> TrainResult:
+          warn: Callable[[str], None] | None = None, replicas: Replicas = ALONE) -> TrainResult:
     """Train ``model`` for ``stage.steps`` steps, checkpointing every ``stage.ckpt_every`` steps into ``out_dir``.
 
     Resumes from the newest valid checkpoint in ``out_dir`` (a corrupt one is skipped with a warning); otherwise
     starts from ``init_state`` (a model state dict, e.g. a teacher's weights for the student) or the seeded random
     init. ``stop_after`` ends early after that many steps of this call (tests of resume). ``extra`` (JSON-able) is
-    stored in every checkpoint: arch, width, config hash, input normalisation.
+    stored in every checkpoint: arch, width, config hash, input normalisation. ``replicas``: this process's share
+    of a data-parallel stage (see :class:`Replicas`); rank 0 alone writes, and its reports are the ones to show.
     """
     t_start = time.perf_counter()
     fs = _stage_fs(out_dir)
     out_dir = fs.location
-    fs.makedirs()
-    _remove_temp_files(fs)
+    writer = replicas.writer
+    if writer:
+        fs.makedirs()
+        _remove_temp_files(fs)
     model.to(device)
     optimizer = make_optimizer(model, stage.optim)
     scheduler = make_scheduler(optimizer, stage.optim)
@@ -201,24 +240,31 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
     total = stage.steps
     stop = total if stop_after is None else min(total, start + stop_after)
-    _write_state(fs, {"step": start, "steps": total, "finished": start >= total,
-                           "config_hash": extra.get("config_hash"), "stage": objective.name})
+    if writer:
+        _write_state(fs, {"step": start, "steps": total, "finished": start >= total,
+                          "config_hash": extra.get("config_hash"), "stage": objective.name})
     if start >= total:
         return TrainResult(objective.name, start, total, True, resumed_from, checkpoints, None,
                            time.perf_counter() - t_start, 0.0, 0)
 
     model.train()
+    net = replicas.wrap(model) if replicas.wrap is not None else model  # checkpoints hold ``model``'s own keys
+    all_true = replicas.all_true or bool
+    make_batch = objective.make_batch
+    if replicas.size > 1:
+        make_batch = functools.partial(objective.make_batch, slots=replicas.slots(stage.batch_size))
     bad_in_row = skipped = 0
     last_loss: float | None = None
     ema: float | None = None
     t_loop = time.perf_counter()
-    prefetch = Prefetcher(objective.make_batch, start, stop, depth=2)
+    prefetch = Prefetcher(make_batch, start, stop, depth=2)
     try:
         for step, batch in prefetch:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss, terms = objective.loss(model, batch, step)
+            loss, terms = objective.loss(net, batch, step)
             optimizer.zero_grad(set_to_none=True)
-            ok = bool(torch.isfinite(loss))
+            # every replica backpropagates (its gradients are averaged in backward) or none does
+            ok = all_true(bool(torch.isfinite(loss)))
             if ok:
                 loss.backward()
                 max_norm = stage.optim.grad_clip if stage.optim.grad_clip > 0 else math.inf
@@ -246,7 +292,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 last_loss = float(loss.detach())
                 ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss
             # no checkpoint right after a skipped step (the last good one stays the newest), except the final one
-            if (ok and done_steps % stage.ckpt_every == 0) or done_steps == total:
+            if writer and ((ok and done_steps % stage.ckpt_every == 0) or done_steps == total):
                 if not _params_finite(model):
                     raise NumericalError(f"{objective.name}: the weights became non-finite by step {done_steps}; "
                                          f"not saved, the last good checkpoint in {out_dir} is kept")
@@ -263,8 +309,9 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                                      {k: float(v) for k, v in terms.items()}, done_steps >= total))
     finally:
         prefetch.close()
+    t_end = time.perf_counter()
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
-                       time.perf_counter() - t_start, prefetch.wait_s, skipped)
+                       t_end - t_start, prefetch.wait_s, skipped, loop_s=t_end - t_loop)
 
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:

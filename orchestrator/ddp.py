@@ -1,0 +1,207 @@
+"""Data-parallel training of one teacher or the student on Ray Train: N DDP workers, one model, one stage folder.
+
+With ``teacher.workers`` (``student.workers``) = 1 the stage runs in one actor of :mod:`orchestrator.actors`, as
+always. With N > 1 it runs as a ``ray.train.torch.TorchTrainer`` job of N workers (``ScalingConfig``: one worker per
+``num_cpus`` / ``num_gpus`` share; gloo on CPU, NCCL on GPUs), launched and followed by a small group actor that
+answers the driver exactly like the single actor (``train()``, ``progress()``, ``take_warnings()``), so the driver's
+loop, the progress board (one row per run) and the report do not change:
+
+- each worker runs the stage's own :func:`tasks.stages.train_teacher` / :func:`tasks.stages.train_student` with a
+  :class:`tasks.train.Replicas`: its rank's equal share of every step's global batch (the step still names the
+  samples and augmentation draws), the model wrapped in ``DistributedDataParallel`` (gradients averaged in
+  backward), and a MIN all-reduce so that a NaN/Inf loss on any worker skips the step on all of them;
+- rank 0 alone writes the stage folder (the same full-state checkpoints with sha256 sidecars, keep-k,
+  ``state.json``): the run directory stays the one source of truth, and nothing is reported to Ray Train's storage;
+- a killed worker fails the group: ``FailureConfig`` makes Ray Train start a new group, whose workers resume from
+  the newest valid checkpoint; a rerun of the command, with any N dividing the batch, resumes the same way.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import uuid
+from dataclasses import asdict
+
+import ray
+
+from orchestrator import actors
+from tasks.config import Config, to_dict
+
+#: how often Ray Train restarts a failed worker group of one stage (each restart resumes from the checkpoint)
+MAX_FAILURES = actors.MAX_RESTARTS
+
+
+def teacher_actor(cfg: Config, index: int, out_dir: str, init: str | None):
+    """The actor that trains teacher ``index``: a TeacherActor, or a TeacherGroup when ``teacher.workers`` > 1."""
+    if cfg.teacher.workers > 1:
+        return TeacherGroup.options(num_cpus=0).remote(to_dict(cfg), index, out_dir, init)
+    return actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus).remote(
+        to_dict(cfg), index, out_dir, init)
+
+
+def student_actor(cfg: Config, *, workers: int):
+    """The actor that trains the student (``workers`` > 1: a StudentGroup) or fine-tunes it (always one actor)."""
+    if workers > 1:
+        return StudentGroup.options(num_cpus=0).remote(to_dict(cfg))
+    return actors.StudentActor.options(num_cpus=cfg.student.num_cpus, num_gpus=cfg.student.num_gpus).remote(
+        to_dict(cfg))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The group actor on the driver's side: starts the Ray Train job and relays rank 0's reports
+
+class _Group(actors._StageActor):
+    """Runs one stage as a TorchTrainer job; rank 0 posts its progress, warnings and result here."""
+
+    stage = ""
+
+    def __init__(self, cfg_dict: dict):
+        super().__init__(cfg_dict)
+        self._cfg_dict = cfg_dict
+        self._result: dict | None = None
+        self._pids: dict[int, int] = {}
+        self._pid_lock = threading.Lock()
+
+    # called by the workers
+    def post_progress(self, progress: dict) -> None:
+        with self._lock:
+            self._progress = progress
+
+    def post_warning(self, message: str) -> None:
+        self._warn(message)
+
+    def post_result(self, result: dict) -> None:
+        with self._lock:
+            self._result = result
+
+    def register(self, rank: int, pid: int) -> None:
+        with self._pid_lock:
+            self._pids[rank] = pid
+
+    def worker_pids(self) -> dict[int, int]:
+        """{rank: process id} of the current worker group (the fault-injection tests kill one)."""
+        with self._pid_lock:
+            return dict(self._pids)
+
+    def _fit(self, args: dict) -> dict:
+        """Run the stage on ``workers`` DDP workers; the TrainResult (as a dict) rank 0 posted."""
+        from ray.train import FailureConfig, RunConfig, ScalingConfig
+        from ray.train.torch import TorchConfig, TorchTrainer
+
+        stage = getattr(self.cfg, self.stage)
+        use_gpu = stage.num_gpus > 0
+        resources = {"CPU": stage.num_cpus, **({"GPU": stage.num_gpus} if use_gpu else {})}
+        with self._lock:
+            self._result = None
+        trainer = TorchTrainer(
+            _worker_loop,
+            train_loop_config={"stage": self.stage, "cfg": self._cfg_dict, "args": args,
+                               "group": ray.get_runtime_context().current_actor},
+            torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
+            scaling_config=ScalingConfig(num_workers=stage.workers, use_gpu=use_gpu,
+                                         resources_per_worker=resources),
+            run_config=RunConfig(name=f"distillflow-{self.stage}-{uuid.uuid4().hex[:8]}",
+                                 storage_path=train_storage(),
+                                 failure_config=FailureConfig(max_failures=MAX_FAILURES)))
+        outcome = trainer.fit()
+        if outcome.error is not None:
+            raise outcome.error
+        with self._lock:
+            if self._result is None:
+                raise RuntimeError(f"the {self.stage} job of {stage.workers} workers ended without a result")
+            return dict(self._result)
+
+
+def train_storage() -> str:
+    """Where Ray Train keeps its own bookkeeping of a job (no checkpoints: those live in the run directory)."""
+    return os.environ.get("DISTILLFLOW_TRAIN_STORAGE", os.path.join(os.path.expanduser("~"), "ray_results"))
+
+
+@ray.remote(max_restarts=actors.MAX_RESTARTS, max_task_retries=actors.MAX_RESTARTS, max_concurrency=4)
+class TeacherGroup(_Group):
+    """Teacher ``index`` on ``teacher.workers`` DDP workers; the same calls as a TeacherActor."""
+
+    stage = "teacher"
+
+    def __init__(self, cfg_dict: dict, index: int, out_dir: str, init: str | None = None):
+        super().__init__(cfg_dict)
+        self.index, self.out_dir, self.init = index, out_dir, init
+
+    def train(self, stop_after: int | None = None) -> dict:
+        """Train to the configured step count from the newest valid checkpoint; the TrainResult as a dict."""
+        return self._fit({"index": self.index, "out_dir": self.out_dir, "init": self.init,
+                          "stop_after": stop_after})
+
+
+@ray.remote(max_restarts=actors.MAX_RESTARTS, max_task_retries=actors.MAX_RESTARTS, max_concurrency=4)
+class StudentGroup(_Group):
+    """The student (stage 2) on ``student.workers`` DDP workers; the same ``train`` call as a StudentActor."""
+
+    stage = "student"
+
+    def train(self, shard_paths: list[str], init_checkpoint: str | None, out_dir: str,
+              stage_hash: str | None = None, stop_after: int | None = None,
+              shard_sha256: list[str] | None = None) -> dict:
+        """Train (or resume) the student; the TrainResult as a dict."""
+        return self._fit({"shard_paths": shard_paths, "init_checkpoint": init_checkpoint, "out_dir": out_dir,
+                          "stage_hash": stage_hash, "stop_after": stop_after, "shard_sha256": shard_sha256})
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# One worker of the group
+
+def _worker_loop(config: dict) -> None:
+    """Train this worker's share of the stage (the TorchTrainer's ``train_loop_per_worker``)."""
+    import torch
+    import ray.train
+
+    from tasks.config import from_dict
+    from tasks.stages import train_student, train_teacher
+    from tasks.train import Replicas
+
+    context = ray.train.get_context()
+    rank, size = context.get_world_rank(), context.get_world_size()
+    group, args = config["group"], dict(config["args"])
+    ray.get(group.register.remote(rank, os.getpid()))
+    cfg = from_dict(config["cfg"])
+    stage = getattr(cfg, config["stage"])
+    threads = max(1, int(round(stage.num_cpus)))
+    torch.set_num_threads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    if stage.num_gpus > 0 and torch.cuda.is_available():
+        torch.cuda.set_device(ray.train.torch.get_device())  # 'cuda' = this worker's GPU
+    replicas = Replicas(rank=rank, size=size, wrap=_wrap_ddp, all_true=_all_true)
+    report = {}
+    if rank == 0:
+        report = {"on_progress": lambda p: group.post_progress.remote(asdict(p)),
+                  "warn": lambda m: group.post_warning.remote(m)}
+    if config["stage"] == "teacher":
+        result = train_teacher(cfg, args["index"], args["out_dir"], init=args["init"],
+                               stop_after=args["stop_after"], replicas=replicas, **report)
+    else:
+        result = train_student(cfg, args["shard_paths"], args["init_checkpoint"], args["out_dir"],
+                               stage_hash=args["stage_hash"], stop_after=args["stop_after"],
+                               shard_sha256=args["shard_sha256"], replicas=replicas, **report)
+    if rank == 0:
+        ray.get(group.post_result.remote(asdict(result)))
+
+
+def _wrap_ddp(model):
+    """The model as one DDP replica (its parameters already on this worker's device)."""
+    import torch
+    from torch.nn.parallel import DistributedDataParallel
+
+    device = next(model.parameters()).device
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def _all_true(flag: bool) -> bool:
+    """True on every worker iff ``flag`` is True on all of them (a MIN all-reduce over the group)."""
+    import torch
+    import torch.distributed as dist
+
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    value = torch.tensor([1 if flag else 0], dtype=torch.int32, device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MIN)
+    return bool(value.item())

@@ -1,0 +1,186 @@
+"""Data-parallel teachers and student on Ray Train (gloo on 2 CPUs): a tiny pipeline end to end with 2 teachers of 2
+workers each (at once) and a 2-worker student; 2 workers at batch 1 against 1 worker at batch 2; resuming a
+2-worker run with 1 worker; SIGKILL of one worker mid-run.
+
+Every job shares the session Ray (2 CPUs): the teachers' workers take 0.5 CPU each (both teachers run at once), the
+student's 1 CPU each. One uninterrupted pipeline run (module fixture) is the reference of the other tests.
+
+Tolerances: 2 workers at batch 1 and 1 worker at batch 2 compute the same mean gradient (the warm-up loss is a mean
+over samples of equal size) in another float32 summation order (a batch-2 convolution's weight gradient against two
+batch-1 gradients averaged by DDP), so they are not bitwise equal; Adam's first steps move every weight by about ±lr
+whatever the gradient's size, so a rounding-level difference shows as a tiny fraction of lr, while a different
+sample order moves weights by about lr. The tests allow 5 % of lr and check that a shifted sample order exceeds lr.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from orchestrator import actors, ddp, driver
+from orchestrator.progress import ProgressBoard
+from orchestrator.rundir import RunDirectory
+from tasks import checkpoint as ckpt
+from tasks.config import load_config
+from tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
+from tasks.train import Replicas, read_state
+from tests.ray_helpers import wait_for
+
+pytestmark = pytest.mark.ray
+
+#: 8 pairs of 48×64; 2 teachers × 8 steps of global batch 2 on 2 workers (the first 4 steps are the warm-up on
+#: all pixels), 2 shards of 4 pairs, a student of 4 steps of global batch 2 on 2 workers
+OVERRIDES = [
+    "train_data=['synthetic?split=train&n=8&size=48x64']",
+    "eval_data=['synthetic?split=test&n=1&size=48x64']",
+    "teacher.count=2", "teacher.steps=8", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=2",
+    "teacher.warmup_fraction=0.5", "teacher.log_every=1", "teacher.workers=2", "teacher.num_cpus=0.5",
+    "labels.shard_size=4", "labels.members_per_teacher=2",
+    "student.steps=4", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=2",
+    "student.log_every=1", "student.workers=2", "student.num_cpus=1",
+]
+LR = 3e-4  # the tiny preset's teacher lr
+
+
+def tiny_config():
+    return load_config(preset="tiny", overrides=OVERRIDES)
+
+
+def weights(path) -> dict:
+    return ckpt.load_model_weights(path)[0]
+
+
+def max_difference(a, b) -> float:
+    """Largest absolute difference between the model tensors of two checkpoints."""
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    return max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa)
+
+
+def run_here(root: Path) -> dict:
+    """The driver's pipeline in this process on the session Ray (the eval stage with 1 torch thread)."""
+    cfg = tiny_config()
+    cfg.ray.num_cpus = 1
+    try:
+        return driver.run_pipeline(cfg, RunDirectory.open(root, cfg), ProgressBoard(enabled=False))
+    finally:
+        torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def pipeline(ray_session, tmp_path_factory):
+    """One uninterrupted tiny pipeline with data-parallel teachers and student."""
+    root = tmp_path_factory.mktemp("ddp") / "run"
+    return SimpleNamespace(root=root, report=run_here(root), cfg=tiny_config())
+
+
+def copy_checkpoint_to(src_dir: Path, step: int, dest: Path) -> None:
+    """A stage folder holding only the checkpoint of ``step`` (and its sidecar) of ``src_dir``."""
+    dest.mkdir(parents=True)
+    name = ckpt.checkpoint_name(step)
+    for suffix in ("", ".sha256"):
+        shutil.copy2(src_dir / (name + suffix), dest / (name + suffix))
+
+
+def test_two_worker_teachers_and_student_run_end_to_end_and_a_rerun_reuses_them(pipeline):
+    report = pipeline.report
+    teachers = report["stages"]["teachers"]
+    assert {k: (v["status"], v["workers"], v["steps"]) for k, v in teachers.items()} == \
+        {"t0": ("trained", 2, 8), "t1": ("trained", 2, 8)}
+    student = report["stages"]["student"]
+    assert (student["status"], student["workers"], student["steps"]) == ("trained", 2, 4)
+    assert {r["model"] for r in report["results"]} >= {"teacher0", "ensemble", "student"}
+    for folder, steps in ((pipeline.root / "teachers" / "t0", [2, 4, 6, 8]),
+                          (pipeline.root / "teachers" / "t1", [2, 4, 6, 8]),
+                          (pipeline.root / "student", [2, 4])):
+        found = ckpt.list_checkpoints(folder)
+        assert [s for s, _ in found] == steps  # rank 0 alone wrote them: one per ckpt_every, sidecars valid
+        assert all(ckpt.verify_checkpoint(p) for _, p in found)
+        assert read_state(folder)["finished"]
+    # the two teachers are two runs (their own seeds), not one run written twice
+    assert max_difference(pipeline.root / "teachers" / "t0" / ckpt.checkpoint_name(8),
+                          pipeline.root / "teachers" / "t1" / ckpt.checkpoint_name(8)) > 0
+    again = run_here(pipeline.root)
+    assert again["recomputed"] == []
+
+
+def test_two_workers_at_batch_one_match_one_worker_at_batch_two(pipeline, tmp_path, monkeypatch):
+    """Teacher t0 after 2 steps of the 2-worker run (batch 1 each) against 1 worker at batch 2 (in this process)."""
+    cfg = pipeline.cfg
+    ddp_ckpt = pipeline.root / "teachers" / "t0" / ckpt.checkpoint_name(2)
+    train_teacher(cfg, 0, tmp_path / "one", stop_after=2)
+    assert max_difference(ddp_ckpt, tmp_path / "one" / ckpt.checkpoint_name(2)) < 0.05 * LR
+    # the same comparison can fail: one worker fed the next step's samples ends about lr away
+    make_batch = TeacherObjective.make_batch
+    monkeypatch.setattr(TeacherObjective, "make_batch",
+                        lambda self, step, slots=None: make_batch(self, step + 1, slots=slots))
+    train_teacher(cfg, 0, tmp_path / "shifted", stop_after=2)
+    assert max_difference(ddp_ckpt, tmp_path / "shifted" / ckpt.checkpoint_name(2)) > LR
+
+
+def test_replica_shares_make_the_global_batch_so_any_worker_count_sees_the_same_data(pipeline):
+    cfg = pipeline.cfg
+    teacher = TeacherObjective(cfg, open_training_data(cfg.train_data), seed=7)
+    labels = sorted((pipeline.root / "labels").glob("*.parquet"))
+    student = StudentObjective(cfg, ShardStream(labels, seed=7), seed=7)
+    for objective, batch_size in ((teacher, cfg.teacher.batch_size), (student, cfg.student.batch_size)):
+        for step in (0, 5):
+            whole = objective.make_batch(step)
+            shares = [objective.make_batch(step, slots=Replicas(rank=r, size=2).slots(batch_size))
+                      for r in range(2)]
+            for key, value in whole.items():
+                assert torch.equal(torch.cat([s[key] for s in shares]), value), (objective.name, step, key)
+    with pytest.raises(ValueError, match="equal shares"):
+        Replicas(rank=0, size=3).slots(2)
+
+
+def test_resuming_a_two_worker_run_with_one_worker_continues_its_sample_order(pipeline, tmp_path, monkeypatch):
+    """The 2-worker teacher's checkpoint of step 2, resumed by 1 worker (batch 2) for 2 steps: the 2-worker run's
+    step-4 weights, up to the summation order; resumed on the wrong samples it ends about lr away."""
+    cfg = pipeline.cfg
+    t0 = pipeline.root / "teachers" / "t0"
+    copy_checkpoint_to(t0, 2, tmp_path / "resumed")
+    result = train_teacher(cfg, 0, tmp_path / "resumed", stop_after=2)
+    assert result.resumed_from == 2 and result.step == 4
+    assert max_difference(t0 / ckpt.checkpoint_name(4), tmp_path / "resumed" / ckpt.checkpoint_name(4)) < 0.05 * LR
+    make_batch = TeacherObjective.make_batch
+    monkeypatch.setattr(TeacherObjective, "make_batch",
+                        lambda self, step, slots=None: make_batch(self, step + 1, slots=slots))
+    copy_checkpoint_to(t0, 2, tmp_path / "shifted")
+    train_teacher(cfg, 0, tmp_path / "shifted", stop_after=2)
+    assert max_difference(t0 / ckpt.checkpoint_name(4), tmp_path / "shifted" / ckpt.checkpoint_name(4)) > LR
+
+
+@pytest.mark.slow
+def test_sigkill_of_one_worker_restarts_the_group_and_ends_bitwise_as_the_uninterrupted_run(pipeline, ray_session,
+                                                                                           tmp_path):
+    ray = ray_session
+    cfg = pipeline.cfg
+    out = tmp_path / "t0"
+    group = ddp.teacher_actor(cfg, 0, str(out), None)
+    try:
+        ref = group.train.remote()
+        pids = wait_for(lambda: (lambda p: p if len(p) == 2 else None)(ray.get(group.worker_pids.remote())),
+                        timeout=120, what="both workers started")
+        wait_for(lambda: (ray.get(group.progress.remote(), timeout=30) or {}).get("step", 0) >= 2, timeout=120,
+                 what="teacher step 2")
+        os.kill(pids[1], signal.SIGKILL)
+        result = ray.get(ref, timeout=300)
+        new_pids = ray.get(group.worker_pids.remote())
+    finally:
+        actors.kill([group])
+    assert set(new_pids.values()).isdisjoint(pids.values()), "the worker group was not restarted"
+    assert result["finished"] and result["step"] == cfg.teacher.steps
+    assert result["resumed_from"] is not None and result["resumed_from"] >= 2
+    mine = ckpt.list_checkpoints(out)
+    theirs = ckpt.list_checkpoints(pipeline.root / "teachers" / "t0")
+    assert [s for s, _ in mine] == [s for s, _ in theirs] == [2, 4, 6, 8]
+    for (_, a), (_, b) in zip(mine, theirs):
+        wa, wb = weights(a), weights(b)
+        assert all(torch.equal(wa[k], wb[k]) for k in wa), f"{a} differs from {b}"
