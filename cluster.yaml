@@ -1,9 +1,14 @@
-# Ray cluster launcher config for DistillFlow: one CPU head (driver, labelling tasks) and GPU workers
-# (teacher and student actors). Start it with `ray up cluster.yaml`, then submit the job:
+# Ray cluster launcher config for DistillFlow: one CPU head (driver) and GPU workers (teachers, labelling tasks,
+# student). Start it with `ray up cluster.yaml`, then submit the job:
 #   ray job submit --address http://<head>:8265 --working-dir . -- distillflow run --preset paper --run-dir s3://bucket/run
+# The paper run with 2 teachers of 4 GPUs each at once and a 4-GPU student (Ray Train DDP, README "On a Ray cluster"):
+#   ray job submit --address http://<head>:8265 --working-dir . -- distillflow run --preset paper \
+#       --run-dir s3://bucket/run --set teacher.workers=4 --set student.workers=4
+# needs 8 GPUs: the two 4-GPU g5.12xlarge workers below (each teacher's 4 workers fit on one node; NCCL also spans
+# nodes when they do not).
 cluster_name: distillflow
 
-max_workers: 4
+max_workers: 2
 upscaling_speed: 1.0
 idle_timeout_minutes: 10
 
@@ -26,10 +31,10 @@ available_node_types:
           Ebs: {VolumeSize: 200}
   gpu_worker:
     min_workers: 0
-    max_workers: 4
-    resources: {"CPU": 8, "GPU": 1}
+    max_workers: 2
+    resources: {"CPU": 48, "GPU": 4}
     node_config:
-      InstanceType: g5.2xlarge
+      InstanceType: g5.12xlarge  # 4 × A10G (24 GiB each), 48 vCPUs, 192 GiB
       ImageId: latest_dlami
       BlockDeviceMappings:
         - DeviceName: /dev/sda1

@@ -5,11 +5,13 @@ the Ray benchmark) and prints the report.
 - flops: FLOP counting and the device's peak
 - train_step, inference, cost_volume, labeling, student_input: one benchmark each
 - teacher_processes: the single-process and bare-process halves of the Ray benchmark
+- ddp: the config and figures of the data-parallel (Ray Train) benchmark
 
 Every figure is a ratio of quantities measured in the same run, so it holds on a shared, noisy machine.
 """
 
 from benchmarks.cost_volume import bench_cost_volume
+from benchmarks.ddp import ddp_config, ddp_figures, step_seconds
 from benchmarks.flops import conv2d_flops, count_flops, matmul_flops, op_time_shares, peak_cases
 from benchmarks.harness import (SECTIONS, TARGETS, BenchSettings, attach_targets, bench_settings, check_target,
                                 cpu_name, demo_config, device_info, format_table, interleave, log, median,

@@ -4,6 +4,10 @@ The Ray benchmark compares, in interleaved rounds, two short teacher runs (a) on
 process with 2 torch threads, (b) as two ``TeacherActor``s in parallel with 1 CPU each, and (c) as two bare
 subprocesses in parallel with 1 thread each (every variant starts cold, as a real run does):
 ``parallel_speedup`` = a / b and ``overhead_vs_processes`` = b / c − 1 (medians of per-round ratios).
+
+The data-parallel benchmark (``ddp``) trains one teacher on the same global batch, in interleaved rounds, as one
+``TeacherActor`` and as a Ray Train job of 2 workers, every worker with the same resources (1 CPU, or 1 GPU each
+when there are 2): ``step_ratio`` = a 2-worker global step's time / a 1-worker step's (benchmarks.ddp).
 Output: an aligned table, or with ``--json`` exactly one JSON object on stdout (progress on stderr).
 """
 
@@ -22,7 +26,7 @@ from typing import Iterator
 import ray
 import torch
 
-from orchestrator import actors
+from orchestrator import actors, ddp
 import benchmarks as bm
 from tasks.config import to_dict
 
@@ -114,6 +118,43 @@ def _ray_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.dev
             ray.shutdown()
 
 
+def _train_one_teacher(cfg, out_dir: str) -> dict:
+    """The TrainResult (a dict) of teacher 0 trained in its stage's actor or Ray Train job (freed afterwards)."""
+    actor = ddp.teacher_actor(cfg, 0, out_dir, None)
+    try:
+        return ray.get(actor.train.remote())
+    finally:
+        actors.kill([actor])
+        _wait_for_cpus(int(cfg.teacher.num_cpus * cfg.teacher.workers))
+
+
+def bench_ddp(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> dict:
+    """Interleaved rounds of one teacher on 1 worker (an actor) and on 2 Ray Train workers, same resources each."""
+    gpus = torch.cuda.device_count() if device.type == "cuda" else 0
+    per_gpu = 0.0 if gpus == 0 else (1.0 if gpus >= 2 else 0.5)  # one GPU: the 2 workers share it
+    configs = {n: bm.ddp_config(settings, workers=n, num_cpus=1.0, num_gpus=per_gpu) for n in (1, 2)}
+    times: dict[int, list[float]] = {1: [], 2: []}
+    bm.log(f"ddp: 1 teacher × {settings.ddp_steps} steps of batch {settings.ddp_batch} on 1 and 2 workers, "
+           f"{settings.ddp_repeats} rounds")
+    for r in range(settings.ddp_repeats):
+        for n in ((1, 2) if r % 2 == 0 else (2, 1)):
+            result = _train_one_teacher(configs[n], str(workdir / f"round{r}" / f"w{n}"))
+            times[n].append(bm.step_seconds(result))
+    return dict(bm.ddp_figures(times[1], times[2]), steps=settings.ddp_steps, global_batch=settings.ddp_batch,
+                per_worker=f"{per_gpu:g} GPU" if per_gpu else "1 CPU")
+
+
+def _ddp_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> dict:
+    """The data-parallel benchmark on a local Ray started (and stopped) here, or on the running one."""
+    started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2),
+                              num_gpus=torch.cuda.device_count() if device.type == "cuda" else None)
+    try:
+        return bench_ddp(settings, workdir=workdir, device=device)
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_benchmarks(*, quick: bool) -> dict:
     """Every benchmark; the report as one JSON-able dict (``bench_s`` in each section: its own run time)."""
     from tasks.train import choose_device
@@ -142,6 +183,7 @@ def run_benchmarks(*, quick: bool) -> dict:
         section("student_input", lambda: bm.bench_student_input(
             settings, shards=labelled["shards"], sha256=labelled["sha256"], init_checkpoint=labelled["members"][0],
             label_config=labelled["config"], workdir=work))
+        section("ddp", lambda: _ddp_section(settings, workdir=work / "ddp", device=device))
     report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
     report["targets"] = bm.target_summary(report["benchmarks"])
     report["wall_s"] = time.perf_counter() - t_start

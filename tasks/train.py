@@ -123,7 +123,8 @@ class TrainResult:
     wall_s: float
     data_wait_s: float
     skipped_steps: int
-    #: seconds in the step loop alone (no model build, data opening or resume): loop_s / steps run = a step's time
+    #: seconds of the steps after this call's first (which carries one-off set-up: allocations, DDP's buckets), so
+    #: loop_s / (steps run − 1) = one step's time
     loop_s: float = 0.0
 
 
@@ -257,6 +258,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     last_loss: float | None = None
     ema: float | None = None
     t_loop = time.perf_counter()
+    t_first: float | None = None  # when this call's first step ended
     prefetch = Prefetcher(make_batch, start, stop, depth=2)
     try:
         for step, batch in prefetch:
@@ -288,6 +290,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 optimizer.step()
             scheduler.step()
             done_steps = step + 1
+            if t_first is None:
+                t_first = time.perf_counter()
             if ok:
                 last_loss = float(loss.detach())
                 ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss
@@ -311,7 +315,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
         prefetch.close()
     t_end = time.perf_counter()
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
-                       t_end - t_start, prefetch.wait_s, skipped, loop_s=t_end - t_loop)
+                       t_end - t_start, prefetch.wait_s, skipped, loop_s=t_end - (t_first or t_end))
 
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:

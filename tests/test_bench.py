@@ -26,6 +26,7 @@ EXPECTED = {
                  "overhead_first_shard", "bytes_per_pair", "roundtrip_max_abs_err"],
     "ray": ["sequential_s", "ray_s", "processes_s", "parallel_speedup", "overhead_vs_processes", "ray_init_s"],
     "student_input": ["wall_s", "data_wait_s", "wait_fraction"],
+    "ddp": ["one_worker_step_s", "two_worker_step_s", "step_ratio", "scaling_efficiency"],
 }
 #: measures that are differences of times, so legitimately negative on a noisy machine (but > -1)
 SIGNED = {"overhead_vs_inference", "overhead_first_shard", "overhead_vs_processes", "max_abs_diff",
