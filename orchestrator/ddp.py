@@ -48,6 +48,11 @@ def student_actor(cfg: Config, *, workers: int):
         to_dict(cfg))
 
 
+def on_workers(workers: int) -> str:
+    """What the progress board adds to a run's row: '' for one actor, ' (N workers)' for a data-parallel job."""
+    return f" ({workers} workers)" if workers > 1 else ""
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The group actor on the driver's side: starts the Ray Train job and relays rank 0's reports
 
@@ -106,11 +111,23 @@ class _Group(actors._StageActor):
                                  failure_config=FailureConfig(max_failures=MAX_FAILURES)))
         outcome = trainer.fit()
         if outcome.error is not None:
-            raise outcome.error
+            raise _user_error(outcome.error) from outcome.error
         with self._lock:
             if self._result is None:
                 raise RuntimeError(f"the {self.stage} job of {stage.workers} workers ended without a result")
             return dict(self._result)
+
+
+def _user_error(error: BaseException) -> BaseException:
+    """The project's own error (DataError, NumericalError, OSError, ...) a worker raised, so the CLI prints its one
+    paragraph; else Ray Train's error as it is."""
+    from tasks.errors import DistillFlowError
+
+    for failure in (getattr(error, "worker_failures", None) or {}).values():
+        cause = getattr(failure, "cause", None) or failure
+        if isinstance(cause, (DistillFlowError, OSError)):
+            return cause
+    return error
 
 
 def train_storage() -> str:

@@ -233,7 +233,8 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
         actor = ddp.teacher_actor(cfg, i, out, init)  # one actor, or a Ray Train job of teacher.workers
         running[f"{label}t{i}"] = actor
         refs[f"{label}t{i}"] = actor.train.remote()
-        board.add(f"{label}t{i}", total=cfg.teacher.steps, desc=f"teacher {label}t{i}")
+        board.add(f"{label}t{i}", total=cfg.teacher.steps,
+                  desc=f"teacher {label}t{i}{ddp.on_workers(cfg.teacher.workers)}")
         info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained", "workers": cfg.teacher.workers}
     return info, running, refs
 
@@ -360,8 +361,9 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 
 def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, method: str, *call_args) -> dict:
     # stage 2 on student.workers (a Ray Train job when > 1); fine-tuning in one actor
-    actor = ddp.student_actor(cfg, workers=cfg.student.workers if method == "train" else 1)
-    board.add(name, total=total, desc=name)
+    workers = cfg.student.workers if method == "train" else 1
+    actor = ddp.student_actor(cfg, workers=workers)
+    board.add(name, total=total, desc=name + ddp.on_workers(workers))
     try:
         return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]
     finally:

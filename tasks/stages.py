@@ -23,8 +23,8 @@ from tasks.config import Config, StageConfig, TransformConfig, config_hash
 from tasks.datasets import open_dataset
 from tasks.errors import ConfigError, DataError
 from tasks.occlusion import fb_occlusion
-from tasks.train import (ALONE, Progress, Replicas, TrainResult, build_stage_model, choose_device, downsample_flow, predict_pair,
-                         resize_to_at_least, seed_everything, train)
+from tasks.train import (ALONE, Progress, Replicas, TrainResult, build_stage_model, choose_device, downsample_flow,
+                         predict_pair, resize_to_at_least, seed_everything, train)
 from tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
                               SuperpixelNoise, standard_augmentations)
 

@@ -184,3 +184,32 @@ def test_sigkill_of_one_worker_restarts_the_group_and_ends_bitwise_as_the_uninte
     for (_, a), (_, b) in zip(mine, theirs):
         wa, wb = weights(a), weights(b)
         assert all(torch.equal(wa[k], wb[k]) for k in wa), f"{a} differs from {b}"
+
+
+def test_a_workers_own_error_reaches_the_user_unwrapped():
+    """A DataError / NumericalError raised in a worker is what the CLI prints (its one paragraph), not Ray Train's
+    wrapper; other failures stay Ray Train's error."""
+    from ray.exceptions import RayTaskError
+    from ray.train.v2.api.exceptions import WorkerGroupError
+
+    from tasks.errors import NumericalError
+
+    own = NumericalError("teacher: 5 consecutive steps gave NaN/Inf")
+    wrapped = RayTaskError("train_fn", "remote traceback", own)
+    assert ddp._user_error(WorkerGroupError("rank 1 failed", {0: RuntimeError("gloo"), 1: wrapped})) is own
+    other = WorkerGroupError("rank 0 died", {0: RuntimeError("connection reset")})
+    assert ddp._user_error(other) is other
+
+
+def test_workers_must_split_the_global_batch_and_do_not_change_the_stage_hash():
+    from tasks.config import config_hash
+    from tasks.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"teacher\.workers"):
+        load_config(preset="tiny", overrides=["teacher.batch_size=2", "teacher.workers=3"])
+    with pytest.raises(ConfigError, match=r"finetune\.workers"):
+        load_config(preset="tiny", overrides=["finetune.batch_size=2", "finetune.workers=2"])
+    one = load_config(preset="tiny", overrides=["student.workers=1"])
+    two = load_config(preset="tiny", overrides=["student.workers=2"])
+    for section in ("teacher", "student"):  # a run resumes with another worker count (same samples per step)
+        assert config_hash(one, section=section) == config_hash(two, section=section)
