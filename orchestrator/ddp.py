@@ -107,7 +107,7 @@ class _Group(actors._StageActor):
             scaling_config=ScalingConfig(num_workers=stage.workers, use_gpu=use_gpu,
                                          resources_per_worker=resources),
             run_config=RunConfig(name=f"distillflow-{self.stage}-{uuid.uuid4().hex[:8]}",
-                                 storage_path=train_storage(),
+                                 storage_path=train_storage(args["out_dir"]),
                                  failure_config=FailureConfig(max_failures=MAX_FAILURES)))
         outcome = trainer.fit()
         if outcome.error is not None:
@@ -130,9 +130,13 @@ def _user_error(error: BaseException) -> BaseException:
     return error
 
 
-def train_storage() -> str:
-    """Where Ray Train keeps its own bookkeeping of a job (no checkpoints: those live in the run directory)."""
-    return os.environ.get("DISTILLFLOW_TRAIN_STORAGE", os.path.join(os.path.expanduser("~"), "ray_results"))
+def train_storage(out_dir: str) -> str:
+    """Where Ray Train keeps its own bookkeeping of a stage's job (a marker file that every worker must see, no
+    checkpoints): ``DISTILLFLOW_TRAIN_STORAGE`` if set, else ``ray-train/`` in the stage folder, as the run
+    directory is what every node of a cluster sees."""
+    from tasks.storage import RunFS
+
+    return os.environ.get("DISTILLFLOW_TRAIN_STORAGE") or RunFS.open(out_dir).join("ray-train")
 
 
 @ray.remote(max_restarts=actors.MAX_RESTARTS, max_task_retries=actors.MAX_RESTARTS, max_concurrency=4)
