@@ -36,6 +36,7 @@ hallucinated occlusions.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 from typing import Any, Callable, Sequence
 
 import cv2
@@ -118,26 +119,102 @@ def _integer_map(a: np.ndarray) -> bool:
     return bool(np.allclose(np.abs(lin), np.eye(2)) and np.allclose(off, np.rint(off)))
 
 
-def _warp_image(img: np.ndarray, a: np.ndarray, out_hw: tuple[int, int], *, resize: bool) -> np.ndarray:
+@lru_cache(maxsize=8)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (x, y) float64 grid of an H×W output, cached (read-only)."""
+    x, y = geo.pixel_grid(h, w)
+    x.flags.writeable = y.flags.writeable = False
+    return x, y
+
+
+class _Grid:
+    """The output grid of one frame under the affine ``a`` (old → new pixel), computed at the output size only:
+    q, its source p = A⁻¹q in the old frame, nearest source indices, and slices when ``a`` is an integer map."""
+
+    def __init__(self, a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> None:
+        self.a, self.in_hw, self.out_hw = np.asarray(a, np.float64), in_hw, out_hw
+        self.slices = self._slices()
+
+    def _slices(self) -> tuple[slice, slice] | None:
+        """(rows, columns) slices reading the old frame when ``a`` is ±1 axis-aligned with an integer offset and
+        every source lies inside (crops, flips): exact and cheap."""
+        if not _integer_map(self.a) or abs(self.a[0, 1]) > 0:
+            return None
+        out = []
+        for axis, n_out, n_in in ((1, self.out_hw[0], self.in_hw[0]), (0, self.out_hw[1], self.in_hw[1])):
+            sign, off = int(round(self.a[axis, axis])), int(round(self.a[axis, 2]))
+            first = sign * (0 - off)  # p = sign·(q − off), the inverse of q = sign·p + off
+            last = sign * (n_out - 1 - off)
+            if min(first, last) < 0 or max(first, last) > n_in - 1:
+                return None
+            stop = last + sign
+            out.append(slice(first, None if stop < 0 else stop, sign))
+        return out[0], out[1]
+
+    @cached_property
+    def q(self) -> tuple[np.ndarray, np.ndarray]:
+        return _pixel_grid(*self.out_hw)
+
+    @cached_property
+    def p(self) -> tuple[np.ndarray, np.ndarray]:
+        return geo.apply_affine(geo.invert(self.a), *self.q)
+
+    @cached_property
+    def src_ok(self) -> np.ndarray:
+        """A⁻¹q on the old frame's pixel area (all True for slices)."""
+        return np.ones(self.out_hw, bool) if self.slices is not None else geo.in_frame(*self.p, *self.in_hw)
+
+    @cached_property
+    def nearest(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, columns) of the nearest old pixel of every output pixel, clamped into the old frame."""
+        h, w = self.in_hw
+        px, py = self.p
+        return (np.clip(np.rint(py), 0, h - 1).astype(np.intp), np.clip(np.rint(px), 0, w - 1).astype(np.intp))
+
+    def take(self, field: np.ndarray) -> np.ndarray:
+        """The nearest old value at every output pixel (exact for slices)."""
+        if self.slices is not None:
+            return np.ascontiguousarray(field[self.slices])
+        return field[self.nearest]
+
+
+def _grid(a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> _Grid:
+    """The output grid of the affine ``a`` (old → new pixel)."""
+    return _Grid(a, in_hw, out_hw)
+
+
+def _resample(field: np.ndarray, a: np.ndarray, grid: _Grid, *, border: int) -> np.ndarray:
+    """Bilinear ``field(A⁻¹q)`` on the output grid (cv2.warpAffine; exact slices for integer maps)."""
+    if grid.slices is not None:
+        return np.ascontiguousarray(field[grid.slices], dtype=np.float32)
+    h2, w2 = grid.out_hw
+    return cv2.warpAffine(np.ascontiguousarray(field, dtype=np.float32), grid.a, (w2, h2),
+                          flags=cv2.INTER_LINEAR, borderMode=border)
+
+
+def _warp_image(img: np.ndarray, a: np.ndarray, grid: _Grid, *, resize: bool) -> np.ndarray:
     """Resample an image onto the new grid: exact gather for integer maps, area resize, or bilinear warpAffine."""
-    h2, w2 = out_hw
-    h, w = img.shape[:2]
-    if _integer_map(a):
-        x, y = geo.apply_affine(geo.invert(a), *geo.pixel_grid(h2, w2))
-        xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
-        if xi.min() >= 0 and yi.min() >= 0 and xi.max() < w and yi.max() < h:
-            return np.ascontiguousarray(img[yi, xi], dtype=np.float32)
+    h2, w2 = grid.out_hw
+    if grid.slices is not None:
+        return _resample(img, a, grid, border=cv2.BORDER_REFLECT_101)
     if resize:
         return cv2.resize(img, (w2, h2), interpolation=cv2.INTER_AREA).astype(np.float32)
-    out = cv2.warpAffine(img, a, (w2, h2), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+    out = _resample(img, a, grid, border=cv2.BORDER_REFLECT_101)
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
-def _sample_mask(mask: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Resample a mask and keep it binary: nearest for bool, bilinear thresholded at 0.5 for float (dtype kept)."""
+def _sample_mask(mask: np.ndarray, a: np.ndarray, grid: _Grid, *, nearest: bool, exact: bool) -> np.ndarray:
+    """Resample a mask and keep it binary: nearest for bool (or ``nearest``), bilinear thresholded at 0.5 for
+    float (dtype kept)."""
     if mask.dtype == bool:
-        return geo.nearest_sample(mask, x, y)
-    return (geo.bilinear_sample(mask.astype(np.float32), x, y, padding="border") >= 0.5).astype(np.float32)
+        return grid.take(mask)
+    if nearest or grid.slices is not None:
+        m = grid.take(mask)
+    elif exact:
+        m = geo.bilinear_sample(mask.astype(np.float32), *grid.p, padding="border")
+    else:
+        m = _resample(mask, a, grid, border=cv2.BORDER_REPLICATE)
+    return (m >= 0.5).astype(np.float32)
 
 
 def _and(mask: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -150,73 +227,152 @@ def _or(mask: np.ndarray, bad: np.ndarray) -> np.ndarray:
     return mask | bad if mask.dtype == bool else np.maximum(mask, bad).astype(np.float32)
 
 
+def _new_flow(flow: np.ndarray, grid: _Grid, a_src: np.ndarray, a_dst: np.ndarray, *, sparse: bool,
+              exact: bool) -> np.ndarray:
+    """The transformed vectors: new flow(q) = A_dst(p + w(p)) − A_src(p), p = A_src⁻¹ q."""
+    if sparse or exact:
+        if sparse:  # every kept sparse GT vector is an original measurement, moved to its nearest new pixel
+            rows, cols = grid.nearest
+            px, py = cols.astype(np.float64), rows.astype(np.float64)
+            wv = flow[rows, cols].astype(np.float64)
+        else:
+            px, py = grid.p
+            wv = geo.bilinear_sample(flow, px, py, padding="border").astype(np.float64)
+        nx, ny = geo.apply_affine(a_dst, px + wv[..., 0], py + wv[..., 1])  # A_dst(p + w(p))
+        sx, sy = geo.apply_affine(a_src, px, py)  # A_src(p) (= q for dense flow)
+        return np.stack([nx - sx, ny - sy], axis=-1).astype(np.float32)
+    # dense: A_dst(p + w) − q = L_dst·w + (M q − q) with M = A_dst ∘ A_src⁻¹ and L_dst the linear part of A_dst
+    wv = _resample(flow, a_src, grid, border=cv2.BORDER_REPLICATE)
+    lin = np.asarray(a_dst, np.float64)[:, :2]
+    out = wv if np.array_equal(lin, np.eye(2)) else wv @ lin.T.astype(np.float32)
+    m = geo.compose(a_dst, geo.invert(a_src))
+    if not np.allclose(m, [[1, 0, 0], [0, 1, 0]], rtol=0, atol=1e-12):
+        qx, qy = grid.q
+        d = m - np.array([[1.0, 0, 0], [0, 1.0, 0]])
+        out = out + np.stack(geo.apply_affine(d, qx, qy), axis=-1).astype(np.float32)  # M q − q
+    return np.ascontiguousarray(out, dtype=np.float32)
+
+
 def _direction(sample: Sample, out: Sample, *, flow_key: str, mask_keys: Sequence[str], a_src: np.ndarray,
-               a_dst: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int], sparse: bool) -> None:
-    """Transform one direction's flow and masks: new flow(q) = A_dst(p + w(p)) − A_src(p), p = A_src⁻¹ q."""
-    h, w = in_hw
-    h2, w2 = out_hw
-    qx, qy = geo.pixel_grid(h2, w2)
-    px, py = geo.apply_affine(geo.invert(a_src), qx, qy)
-    src_ok = geo.in_frame(px, py, h, w)
-    if sparse:  # every kept sparse GT vector is an original measurement, moved to its nearest new pixel
-        px, py = np.clip(np.rint(px), 0, w - 1), np.clip(np.rint(py), 0, h - 1)
+               a_dst: np.ndarray, grid: _Grid, sparse: bool, exact: bool) -> None:
+    """Transform one direction's flow and masks on the output grid of ``a_src``."""
     flow = sample.get(flow_key)
     if flow is not None:
-        if sparse:
-            wv = geo.nearest_sample(flow.astype(np.float32), px, py).astype(np.float64)
-        else:
-            wv = geo.bilinear_sample(flow, px, py, padding="border").astype(np.float64)
-        tx, ty = px + wv[..., 0], py + wv[..., 1]  # p + w(p), old coordinates of the other frame
-        nx, ny = geo.apply_affine(a_dst, tx, ty)  # A_dst(p + w(p))
-        sx, sy = geo.apply_affine(a_src, px, py)  # A_src(p) (= q for dense flow)
-        out[flow_key] = np.stack([nx - sx, ny - sy], axis=-1).astype(np.float32)
+        out[flow_key] = _new_flow(flow, grid, a_src, a_dst, sparse=sparse, exact=exact)
     for key in mask_keys:
         if key not in sample:
             continue
         mask = sample[key]
         integer = np.issubdtype(mask.dtype, np.integer)  # e.g. uint8 0/1 from a shard: handled as bool
-        m = _sample_mask(mask != 0 if integer else mask, px, py)
+        m = _sample_mask(mask != 0 if integer else mask, a_src, grid, nearest=sparse, exact=exact)
         # conf'/valid' = m(A⁻¹q)·[A⁻¹q in the old frame]; occ' = m(A⁻¹q) ∨ [A⁻¹q outside]; never the match (§3.4)
-        m = _or(m, ~src_ok) if key.startswith("occ") else _and(m, src_ok)
+        m = _or(m, ~grid.src_ok) if key.startswith("occ") else _and(m, grid.src_ok)
         out[key] = m.astype(mask.dtype) if integer else m
 
 
 def warp_sample(sample: Sample, a1: np.ndarray, a2: np.ndarray, out_hw: tuple[int, int], *,
-                resize: bool = False) -> Sample:
+                resize: bool = False, exact: bool = False) -> Sample:
     """Apply affine ``a1`` to frame 1 and ``a2`` to frame 2 (old → new pixel, 2×3), output size ``out_hw``.
 
-    Images are resampled (area resize when ``resize``, else bilinear with reflected borders, exact for
-    integer maps); flow vectors, confidence and occlusion follow the rule of the module docstring.
+    Every field is resampled once, on the output grid only (its cost is the output's size, not the input's):
+    images bilinearly with reflected borders (area resize when ``resize``; exact gathers for integer maps such as
+    crops and flips), flows bilinearly with clamped borders, masks as the module docstring says. The bilinear
+    sampling is OpenCV's (coordinates on a 1/32-pixel lattice); ``exact=True`` samples flows and float masks with
+    exact float64 weights instead (:func:`tasks.geometry.bilinear_sample`), the reference the tests compare to.
     """
     h, w = check_sample(sample)
     out = dict(sample)
-    out["img1"] = _warp_image(sample["img1"], a1, out_hw, resize=resize)
-    out["img2"] = _warp_image(sample["img2"], a2, out_hw, resize=resize)
+    grid1, grid2 = _grid(a1, (h, w), out_hw), _grid(a2, (h, w), out_hw)
+    out["img1"] = _warp_image(sample["img1"], a1, grid1, resize=resize)
+    out["img2"] = _warp_image(sample["img2"], a2, grid2, resize=resize)
     valid = sample.get("valid")
     sparse = valid is not None and not bool(np.all(valid >= 1))  # bool, 0/1 integer or float valid alike
-    _direction(sample, out, flow_key="flow_fw", mask_keys=FRAME1_MASKS, a_src=a1, a_dst=a2, in_hw=(h, w),
-               out_hw=out_hw, sparse=sparse)
-    _direction(sample, out, flow_key="flow_bw", mask_keys=FRAME2_MASKS, a_src=a2, a_dst=a1, in_hw=(h, w),
-               out_hw=out_hw, sparse=False)
+    _direction(sample, out, flow_key="flow_fw", mask_keys=FRAME1_MASKS, a_src=a1, a_dst=a2, grid=grid1,
+               sparse=sparse, exact=exact)
+    _direction(sample, out, flow_key="flow_bw", mask_keys=FRAME2_MASKS, a_src=a2, a_dst=a1, grid=grid2,
+               sparse=False, exact=exact)
     return out
 
 
 # ----------------------------------------------------------------------------------------------- transforms
 
 
-class Compose:
-    """Apply transforms in order with the same generator."""
+@dataclass(frozen=True)
+class Warp:
+    """One geometric transform's draw: the affines of both frames (old → new pixel, 2×3) and the output size."""
 
-    def __init__(self, transforms: Sequence[Transform]) -> None:
+    a1: np.ndarray
+    a2: np.ndarray
+    out_hw: tuple[int, int]
+    resize: bool = False  # an area resize (RandomDownscale alone keeps cv2.INTER_AREA)
+
+
+def is_geometric(t: Transform) -> bool:
+    """True for a transform that only moves pixels (it has ``plan``), so it composes with its neighbours."""
+    if isinstance(t, RandomApply):
+        return is_geometric(t.transform)
+    return callable(getattr(t, "plan", None))
+
+
+def compose_warps(warps: Sequence[Warp], in_hw: tuple[int, int]) -> Warp | None:
+    """One Warp doing ``warps`` in order: A = A_k ∘ … ∘ A_1 per frame, the last output size (None: identity)."""
+    if not warps:
+        return None
+    a1 = geo.compose(*[wp.a1 for wp in reversed(warps)])
+    a2 = geo.compose(*[wp.a2 for wp in reversed(warps)])
+    return Warp(a1, a2, warps[-1].out_hw, resize=len(warps) == 1 and warps[0].resize)
+
+
+class Compose:
+    """Apply transforms in order with the same generator.
+
+    With ``fuse`` (default), each run of consecutive geometric transforms (flip, affine, downscale, crop) draws
+    its parameters in order, composes them into one affine per frame and resamples every field once, on the
+    output grid of the run (the crop): the cost is that of the output size, not of the full frame. The draws
+    are those of the unfused chain (``fuse=False``, one resampling per transform); results agree up to
+    interpolation (one bilinear sampling instead of several; a downscale composed with other steps is bilinear,
+    not area-averaged).
+    """
+
+    def __init__(self, transforms: Sequence[Transform], *, fuse: bool = True) -> None:
         self.transforms = list(transforms)
+        self.fuse = fuse
+
+    def _warp_run(self, sample: Sample, run: Sequence[Transform], rng: np.random.Generator) -> Sample:
+        """Draw the run's warps in order and resample once."""
+        if not run:
+            return sample
+        h, w = check_sample(sample)
+        hw, warps = (h, w), []
+        for t in run:
+            wp = t.plan(rng, *hw)
+            if wp is not None:
+                warps.append(wp)
+                hw = wp.out_hw
+        total = compose_warps(warps, (h, w))
+        if total is None:
+            return dict(sample)
+        return warp_sample(sample, total.a1, total.a2, total.out_hw, resize=total.resize)
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        run: list[Transform] = []
         for t in self.transforms:
-            sample = t(sample, rng)
-        return sample
+            if self.fuse and is_geometric(t):
+                run.append(t)
+                continue
+            sample = t(self._warp_run(sample, run, rng), rng)
+            run = []
+        return self._warp_run(sample, run, rng)
 
     def __repr__(self) -> str:
-        return f"Compose({self.transforms!r})"
+        return f"Compose({self.transforms!r}, fuse={self.fuse})"
+
+
+def _apply(plan: Warp | None, sample: Sample) -> Sample:
+    """Resample ``sample`` by one drawn warp (a copy when the draw is the identity)."""
+    if plan is None:
+        return dict(sample)
+    return warp_sample(sample, plan.a1, plan.a2, plan.out_hw, resize=plan.resize)
 
 
 @dataclass
@@ -226,10 +382,17 @@ class RandomApply:
     transform: Transform
     p: float = 0.5
 
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+    def _applies(self, rng: np.random.Generator) -> bool:
         if not 0.0 <= self.p <= 1.0:
             raise ValueError(f"RandomApply probability must be in [0, 1], got {self.p!r}")
-        return self.transform(sample, rng) if rng.random() < self.p else dict(sample)
+        return rng.random() < self.p
+
+    def plan(self, rng: np.random.Generator, h: int, w: int) -> Warp | None:
+        """The draw of a geometric ``transform`` (the same draws as a call); None when not applied."""
+        return self.transform.plan(rng, h, w) if self._applies(rng) else None
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        return self.transform(sample, rng) if self._applies(rng) else dict(sample)
 
 
 @dataclass
@@ -239,14 +402,17 @@ class RandomCrop:
 
     size: int | tuple[int, int]
 
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        h, w = check_sample(sample)
+    def plan(self, rng: np.random.Generator, h: int, w: int) -> Warp:
+        """Draw the window's corner."""
         ch, cw = _pair_size(self.size, "crop size")
         if ch > h or cw > w:
-            raise ValueError(f"crop size {(ch, cw)} is larger than the image {sample['img1'].shape}")
+            raise ValueError(f"crop size {(ch, cw)} is larger than the image {(h, w, 3)}")
         y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
         a = geo.translation(-x0, -y0)
-        return warp_sample(sample, a, a, (ch, cw))
+        return Warp(a, a, (ch, cw))
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        return _apply(self.plan(rng, *check_sample(sample)), sample)
 
 
 @dataclass
@@ -256,16 +422,19 @@ class RandomFlip:
     horizontal: float = 0.5
     vertical: float = 0.0
 
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        h, w = check_sample(sample)
+    def plan(self, rng: np.random.Generator, h: int, w: int) -> Warp | None:
+        """Draw the flips (None: no flip)."""
         fx = rng.random() < self.horizontal
         fy = rng.random() < self.vertical
         if not (fx or fy):
-            return dict(sample)
+            return None
         # x' = W − 1 − x (horizontal), y' = H − 1 − y (vertical)
         a = np.array([[-1.0 if fx else 1.0, 0.0, w - 1.0 if fx else 0.0],
                       [0.0, -1.0 if fy else 1.0, h - 1.0 if fy else 0.0]])
-        return warp_sample(sample, a, a, (h, w))
+        return Warp(a, a, (h, w))
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        return _apply(self.plan(rng, *check_sample(sample)), sample)
 
 
 @dataclass
@@ -275,8 +444,8 @@ class RandomDownscale:
     scale: tuple[float, float] = (0.6, 1.0)
     min_size: int | tuple[int, int] | None = None
 
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        h, w = check_sample(sample)
+    def plan(self, rng: np.random.Generator, h: int, w: int) -> Warp | None:
+        """Draw the factor (None: the size does not change)."""
         lo, hi = _range(self.scale, "downscale")
         if lo <= 0:
             raise ValueError(f"downscale factors must be > 0, got {self.scale!r}")
@@ -289,9 +458,12 @@ class RandomDownscale:
         if self.min_size is not None:
             out_hw = (max(out_hw[0], min(mh, h)), max(out_hw[1], min(mw, w)))
         if out_hw == (h, w):
-            return dict(sample)
+            return None
         a = geo.resize_affine((h, w), out_hw)
-        return warp_sample(sample, a, a, out_hw, resize=True)
+        return Warp(a, a, out_hw, resize=True)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        return _apply(self.plan(rng, *check_sample(sample)), sample)
 
 
 @dataclass
@@ -333,10 +505,13 @@ class RandomAffine:
                             rotation=self.relative_rotation, translation=self.relative_translation)
         return a1, geo.compose(jitter, a1)
 
-    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        h, w = check_sample(sample)
+    def plan(self, rng: np.random.Generator, h: int, w: int) -> Warp:
+        """Draw (A1, A2); the size stays."""
         a1, a2 = self.matrices(rng, h, w)
-        return warp_sample(sample, a1, a2, (h, w))
+        return Warp(a1, a2, (h, w))
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        return _apply(self.plan(rng, *check_sample(sample)), sample)
 
 
 # YIQ colour space, for hue rotation about the grey axis
@@ -379,20 +554,24 @@ class ColorJitter:
         check_sample(sample)
         p = self.params(rng)
         extra = [1.0 + float(rng.uniform(-self.per_frame, self.per_frame)) for _ in range(2)]
-        imgs = [np.clip(sample[k].astype(np.float32), 0.0, 1.0) ** p["gamma"] for k in ("img1", "img2")]
-        mean_grey = float(np.mean([img @ _LUMA for img in imgs]))
+        imgs = [np.clip(sample[k].astype(np.float32), 0.0, 1.0) for k in ("img1", "img2")]
+        if p["gamma"] != 1.0:
+            imgs = [cv2.pow(img, p["gamma"]) for img in imgs]  # I^γ
+        mean_grey = float(np.mean([img.reshape(-1, 3).mean(axis=0, dtype=np.float64) @ _LUMA for img in imgs]))
         c, s = np.cos(2 * np.pi * p["hue"]), np.sin(2 * np.pi * p["hue"])
         rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-        hue_mat = (_YIQ2RGB @ rot @ _RGB2YIQ).astype(np.float32)
+        hue_mat = _YIQ2RGB @ rot @ _RGB2YIQ if p["hue"] else np.eye(3)
+        # saturation about each pixel's grey: x ↦ grey·1 + s(x − grey·1) = (s·I + (1 − s)·1·lumaᵀ) x
+        sat = p["saturation"] * np.eye(3) + (1.0 - p["saturation"]) * np.outer(np.ones(3), _LUMA)
         out = dict(sample)
         for key, img, e in zip(("img1", "img2"), imgs, extra):
-            img = img * (p["brightness"] * e)
-            img = mean_grey + p["contrast"] * (img - mean_grey)
-            grey = (img @ _LUMA)[..., None]
-            img = grey + p["saturation"] * (img - grey)
-            if p["hue"]:
-                img = img @ hue_mat.T
-            out[key] = np.clip(img, 0.0, 1.0).astype(np.float32)
+            # brightness k = b·e, contrast c about the mean grey g, saturation, hue: one affine colour map
+            # x ↦ H·S·(c·k·x + (1 − c)·g·1) = (c·k·H·S) x + (1 − c)·g·H·S·1
+            hs = hue_mat @ sat
+            lin = p["contrast"] * p["brightness"] * e * hs
+            off = (1.0 - p["contrast"]) * mean_grey * hs @ np.ones(3)
+            img = cv2.transform(img, np.hstack([lin, off[:, None]]).astype(np.float32))
+            out[key] = np.clip(img, 0.0, 1.0, out=img)
         return out
 
 
@@ -403,25 +582,58 @@ class SuperpixelNoise:
     The teacher's flow and confidence are kept on purpose: the teacher saw the clean I2, so its label stays
     right, and the student must predict the motion of those pixels without seeing them (a hallucinated
     occlusion, caught by variant 1's O' = clip(Õ − Oᵀ, 0, 1)).
+
+    It runs on what the student sees (the output crop, after the geometric transforms). SLIC costs ~0.8 µs a
+    pixel, so on a large crop it runs on the image area-shrunk by an integer factor f, chosen so that a segment
+    still spans at least ``min_segment_pixels`` pixels there, and the labels are repeated back f×f (segment
+    borders on an f-pixel lattice): at 320×896 with 200 segments f = 3, ~8× cheaper; small crops keep f = 1.
     """
 
     n_segments: int = 200
     n_min: int = 8
     n_max: int = 16
     compactness: float = 10.0
+    min_segment_pixels: int = 128
+
+    def factor(self, h: int, w: int) -> int:
+        """The integer shrink factor SLIC runs at for an H×W image (1 = full resolution)."""
+        # f = ⌊√(H·W / (n_segments · min_segment_pixels))⌋, at least 1
+        return max(1, int(np.sqrt(h * w / (self.n_segments * self.min_segment_pixels))))
+
+    def _segments_small(self, img2: np.ndarray) -> tuple[np.ndarray, int]:
+        """SLIC labels of ``img2`` shrunk by its factor f, and f."""
+        from skimage.segmentation import slic
+
+        h, w = img2.shape[:2]
+        f = self.factor(h, w)
+        small = img2 if f == 1 else cv2.resize(img2, (-(-w // f), -(-h // f)), interpolation=cv2.INTER_AREA)
+        labels = slic(small.astype(np.float64), n_segments=self.n_segments, compactness=self.compactness,
+                      start_label=0, channel_axis=-1)
+        return labels, f
+
+    @staticmethod
+    def _full(small: np.ndarray, f: int, hw: tuple[int, int]) -> np.ndarray:
+        """Repeat a 1/f-size array back f×f and cut it to H×W."""
+        if f == 1:
+            return small
+        return np.repeat(np.repeat(small, f, axis=0), f, axis=1)[:hw[0], :hw[1]]
+
+    def segments(self, img2: np.ndarray) -> np.ndarray:
+        """SLIC labels (H×W int) of ``img2``, computed at 1/f of its size and repeated back."""
+        labels, f = self._segments_small(img2)
+        return self._full(labels, f, img2.shape[:2])
 
     def segment_mask(self, img2: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The H×W bool mask of the chosen segments (draws from ``rng`` exactly as ``__call__`` does)."""
-        from skimage.segmentation import slic
-
         if not 1 <= self.n_min <= self.n_max:
             raise ValueError(f"need 1 ≤ n_min ≤ n_max, got n_min={self.n_min}, n_max={self.n_max}")
-        segments = slic(img2.astype(np.float64), n_segments=self.n_segments, compactness=self.compactness,
-                        start_label=0, channel_axis=-1)
+        segments, f = self._segments_small(img2)
         labels = np.unique(segments)
         k = min(int(rng.integers(self.n_min, self.n_max + 1)), labels.size)
         chosen = rng.choice(labels, size=k, replace=False)
-        return np.isin(segments, chosen)
+        lut = np.zeros(int(labels.max()) + 1, bool)
+        lut[chosen] = True
+        return self._full(lut[segments], f, img2.shape[:2])
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         check_sample(sample)
