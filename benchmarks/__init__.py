@@ -3,6 +3,7 @@ the Ray benchmark) and prints the report.
 
 - harness: settings (full and --quick), interleaved timing, paired ratios, targets, the table
 - flops: FLOP counting and the device's peak
+- input_pipeline: synthetic rows and frames of real size, samples/s per core, teacher_input
 - train_step, inference, cost_volume, labeling, student_input: one benchmark each
 - teacher_processes: the single-process and bare-process halves of the Ray benchmark
 
@@ -15,6 +16,8 @@ from benchmarks.harness import (SECTIONS, TARGETS, BenchSettings, attach_targets
                                 cpu_name, demo_config, device_info, format_table, interleave, log, median,
                                 paired_ratio, synchronize, synthetic_spec, target_summary, timed)
 from benchmarks.inference import bench_inference, synthetic_pair
+from benchmarks.input_pipeline import (bench_teacher_input, input_rows, samples_per_s_per_core, wait_fraction,
+                                       write_input_frames, write_input_shard)
 from benchmarks.labeling import bench_labeling, make_checkpoints, read_flow_column
 from benchmarks.student_input import bench_student_input
 from benchmarks.teacher_processes import (ray_teacher_config, run_teacher_processes, run_teachers_parallel,

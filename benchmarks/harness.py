@@ -27,10 +27,12 @@ TARGETS: dict[tuple[str, str], tuple[str, float]] = {
     ("ray", "parallel_speedup"): (">=", 1.2),
     ("ray", "overhead_vs_processes"): ("<=", 0.10),
     ("student_input", "wait_fraction"): ("<=", 0.05),
+    ("student_input", "samples_per_s_per_core"): (">=", 10.0),
+    ("teacher_input", "wait_fraction"): ("<=", 0.05),
 }
 
 #: the benchmark sections, in the order they run and print
-SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input")
+SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input", "teacher_input")
 
 
 def log(message: str) -> None:
@@ -73,6 +75,12 @@ class BenchSettings:
     student_steps: int
     student_batch: int
     student_crop: tuple[int, int]
+    # student_input / teacher_input at real size: KITTI rows and crops (samples/s per core), rows of real
+    # resolution for the wait fractions, rows per timed pass
+    input_kitti_size: tuple[int, int] = (375, 1242)
+    input_kitti_crop: tuple[int, int] = (320, 896)
+    input_real_size: tuple[int, int] = (480, 640)
+    input_rows: int = 8
 
 
 def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
@@ -86,7 +94,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
             cost_volume_shape=(1, 64, 96, 320), cost_volume_repeats=3,
             label_teachers=2, label_members_per_teacher=2, label_width=0.25, label_size=(64, 96), label_pairs=4,
             teacher_steps=4, ray_repeats=1,
-            student_steps=4, student_batch=2, student_crop=(64, 96))
+            student_steps=4, student_batch=2, student_crop=(56, 80), input_rows=4)
     return BenchSettings(
         quick=False, repeats=3, train_sizes=((96, 128), (256, 448)), train_batch=2, train_width=1.0,
         peak_matmul_n=8192 if cuda else 2048, peak_conv=(32, 256, 64, 64) if cuda else (4, 128, 64, 64),
@@ -94,7 +102,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
         cost_volume_shape=(1, 64, 96, 320), cost_volume_repeats=7,
         label_teachers=2, label_members_per_teacher=5, label_width=0.5, label_size=(96, 128), label_pairs=8,
         teacher_steps=60, ray_repeats=3,  # long enough that process start-up (~2 s) is not most of a run
-        student_steps=20, student_batch=4, student_crop=(80, 112))
+        student_steps=20, student_batch=4, student_crop=(56, 80), input_rows=8)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -3,10 +3,17 @@
 Sample ``k`` of a run (``k = step * batch_size + j``) is item ``order(epoch)[k % N]`` of epoch ``k // N``, where the
 order of each epoch is a permutation drawn from ``(seed, epoch)``. Nothing about the data stream needs saving in a
 checkpoint beyond the step; augmentations draw from an RNG seeded by ``(seed, step, j)``.
+
+Batches are built ahead of the step (:func:`batch_loader`): by a background thread of the training process
+(``loader_workers = 0``), or by that many worker processes (a torch ``DataLoader`` over the steps, each worker
+building whole batches, delivered in step order). Since a batch is a function of its step only, the batches are
+the same with any number of workers, and resume stays bitwise.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import queue
 import threading
 import time
@@ -101,14 +108,15 @@ def collate(items: list[dict]) -> dict[str, torch.Tensor]:
 class Prefetcher:
     """Builds the batches of steps ``start..stop-1`` in a background thread, ``depth`` ahead of the consumer.
 
-    ``wait_s`` accumulates the time the consumer spent blocked (the student's input ``wait_fraction``).
+    ``wait_s`` accumulates the time the consumer spent blocked (the student's input ``wait_fraction``),
+    ``wait_first_s`` the part of it spent on the first batch (filling the pipeline).
     """
 
     def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int, *, depth: int = 2):
         self._make = make_batch
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
-        self.wait_s = 0.0
+        self.wait_s = self.wait_first_s = 0.0
         self._thread = threading.Thread(target=self._run, args=(start, stop), daemon=True)
         self._thread.start()
 
@@ -138,7 +146,7 @@ class Prefetcher:
         while True:
             t0 = time.perf_counter()
             item = self._queue.get()
-            self.wait_s += time.perf_counter() - t0
+            self._waited(time.perf_counter() - t0)
             if item is _END:
                 return
             step, batch, exc = item
@@ -146,7 +154,115 @@ class Prefetcher:
                 raise exc
             yield step, batch
 
+    def _waited(self, seconds: float) -> None:
+        """Count a wait (the first one also as ``wait_first_s``)."""
+        if self.wait_s == 0.0 and self.wait_first_s == 0.0:
+            self.wait_first_s = seconds
+        self.wait_s += seconds
+
     def close(self) -> None:
         """Stop the background thread."""
         self._stop.set()
         self._thread.join(timeout=5)
+
+
+class _StepBatches(torch.utils.data.Dataset):
+    """Item i is the batch of step ``start + i`` (or the exception building it raised, re-raised by the consumer
+    as it was)."""
+
+    def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int):
+        self.make, self.start, self.stop = make_batch, start, stop
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __getitem__(self, i: int) -> tuple[dict | None, BaseException | None]:
+        try:
+            return self.make(self.start + i), None
+        except Exception as exc:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
+            return None, exc
+
+
+def _worker_init(_: int) -> None:
+    """One thread per worker process: the workers are the parallelism."""
+    import cv2
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+#: what the fork server imports once, so that every worker it forks starts at once
+_PRELOAD = ["numpy", "cv2", "torch", "tasks.stages"]
+
+
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """Workers come from a fork server (a clean process that only imported the libraries), not from a fork of
+    the training process: OpenCV's and OpenMP's thread pools do not survive a fork (a forked worker deadlocks in
+    cv2.setNumThreads). Spawn where there is no fork server."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(_PRELOAD)
+    return context
+
+
+class WorkerLoader:
+    """Builds the batches of steps ``start..stop-1`` in ``workers`` processes (torch DataLoader), ``depth``
+    batches ahead per worker, in step order. ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s."""
+
+    _waited = Prefetcher._waited
+
+    def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int, depth: int = 2,
+                 pin_memory: bool = False):
+        if workers < 1:
+            raise ValueError(f"WorkerLoader needs at least 1 worker, got {workers}")
+        context = _worker_context()
+        self.start = start
+        self.wait_s = self.wait_first_s = 0.0
+        # its own generator: creating the workers draws a seed from it, never from the training's torch RNG
+        self._loader = torch.utils.data.DataLoader(
+            _StepBatches(make_batch, start, stop), batch_size=None, shuffle=False, num_workers=workers,
+            prefetch_factor=depth, worker_init_fn=_worker_init, multiprocessing_context=context,
+            pin_memory=pin_memory, generator=torch.Generator().manual_seed(0))
+        self._iter = None
+
+    def __iter__(self) -> Iterator[tuple[int, dict]]:
+        self._iter = iter(self._loader)
+        step = self.start
+        while True:
+            t0 = time.perf_counter()
+            try:
+                batch, exc = next(self._iter)
+            except StopIteration:
+                return
+            finally:
+                self._waited(time.perf_counter() - t0)
+            if exc is not None:
+                raise exc
+            yield step, batch
+            step += 1
+
+    def close(self) -> None:
+        """Stop the worker processes."""
+        it, self._iter = self._iter, None
+        if it is not None and hasattr(it, "_shutdown_workers"):
+            it._shutdown_workers()
+
+
+def default_loader_workers(*, configured: int, device_type: str, num_cpus: float) -> int:
+    """Worker processes of a stage: ``configured`` when ≥ 0; auto (−1): 0 on CPU (the step itself uses the
+    cores; a background thread overlaps the batch), on a GPU the actor's CPUs but one, at most the visible ones."""
+    if configured >= 0:
+        return configured
+    if device_type != "cuda":
+        return 0
+    visible = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(int(num_cpus) - 1, visible - 1))
+
+
+def batch_loader(make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int, depth: int = 2,
+                 pin_memory: bool = False) -> "Prefetcher | WorkerLoader":
+    """The batches of steps ``start..stop-1``, built ahead: in a thread (``workers`` = 0) or in worker processes."""
+    if workers <= 0:
+        return Prefetcher(make_batch, start, stop, depth=depth)
+    return WorkerLoader(make_batch, start, stop, workers=workers, depth=depth, pin_memory=pin_memory)

@@ -59,6 +59,9 @@ class StageConfig:
     #: resources of the Ray actor that runs this stage
     num_cpus: float = 1.0
     num_gpus: float = 0.0
+    #: processes building batches ahead of the step (0 = a thread of the training process; -1 = auto: 0 on CPU,
+    #: num_cpus − 1 on a GPU); batches are the same with any number, so it is not part of the config hash
+    loader_workers: int = -1
 
 
 @dataclass
@@ -314,6 +317,8 @@ def validate(cfg: Config) -> Config:
         _check(stage.optim.cycle_steps >= 1, f"{name}.optim.cycle_steps", stage.optim.cycle_steps, ">= 1")
         _check(stage.num_cpus > 0, f"{name}.num_cpus", stage.num_cpus, "> 0")
         _check(stage.num_gpus >= 0, f"{name}.num_gpus", stage.num_gpus, ">= 0")
+        _check(stage.loader_workers >= -1, f"{name}.loader_workers", stage.loader_workers,
+               ">= 0 worker processes, or -1 for auto (0 on CPU, num_cpus − 1 on a GPU)")
     t = cfg.teacher
     _check(t.count >= 1, "teacher.count", t.count, "at least 1")
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
@@ -408,7 +413,7 @@ def dump_yaml(cfg: Config) -> str:
 #: trains only the new one), resources
 _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
 for _stage in ("teacher", "student", "finetune"):
-    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every")}
+    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "loader_workers")}
 _UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
 
 

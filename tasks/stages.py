@@ -154,6 +154,10 @@ class ShardStream:
     def __len__(self) -> int:
         return self.n
 
+    def __getstate__(self) -> dict:
+        """Pickled (to a loader worker) without its cache of decoded rows."""
+        return dict(self.__dict__, _cache=OrderedDict())
+
     def _epoch_plan(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
         rng = np.random.default_rng([self.seed, epoch, 15485863])
         order = rng.permutation(len(self.paths))

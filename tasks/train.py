@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from models import build_model
 from tasks import checkpoint as ckpt
-from tasks.batching import Prefetcher, collate
+from tasks.batching import batch_loader, collate, default_loader_workers
 from tasks.config import Config, OptimConfig, StageConfig
 from tasks.errors import CheckpointError, NumericalError
 from tasks.storage import split_location
@@ -122,6 +122,8 @@ class TrainResult:
     wall_s: float
     data_wait_s: float
     skipped_steps: int
+    #: the part of data_wait_s spent on the first batch (filling the input pipeline)
+    data_wait_first_s: float = 0.0
 
 
 def _params_finite(model: torch.nn.Module) -> bool:
@@ -212,7 +214,10 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     last_loss: float | None = None
     ema: float | None = None
     t_loop = time.perf_counter()
-    prefetch = Prefetcher(objective.make_batch, start, stop, depth=2)
+    workers = default_loader_workers(configured=stage.loader_workers, device_type=device.type,
+                                     num_cpus=stage.num_cpus)
+    prefetch = batch_loader(objective.make_batch, start, stop, workers=workers, depth=2,
+                            pin_memory=device.type == "cuda")
     try:
         for step, batch in prefetch:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
@@ -264,7 +269,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     finally:
         prefetch.close()
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
-                       time.perf_counter() - t_start, prefetch.wait_s, skipped)
+                       time.perf_counter() - t_start, prefetch.wait_s, skipped, prefetch.wait_first_s)
 
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:

@@ -329,14 +329,15 @@ class Compose:
     With ``fuse`` (default), each run of consecutive geometric transforms (flip, affine, downscale, crop) draws
     its parameters in order, composes them into one affine per frame and resamples every field once, on the
     output grid of the run (the crop): the cost is that of the output size, not of the full frame. The draws
-    are those of the unfused chain (``fuse=False``, one resampling per transform); results agree up to
-    interpolation (one bilinear sampling instead of several; a downscale composed with other steps is bilinear,
-    not area-averaged).
+    are those of the unfused chain (``fuse=False``, one resampling per transform; with ``exact`` its flows and
+    float masks use exact float64 bilinear weights, as before the fusion); results agree up to interpolation (one
+    bilinear sampling instead of several; a downscale composed with other steps is bilinear, not area-averaged;
+    tests/test_transforms.py states the tolerance).
     """
 
-    def __init__(self, transforms: Sequence[Transform], *, fuse: bool = True) -> None:
+    def __init__(self, transforms: Sequence[Transform], *, fuse: bool = True, exact: bool = False) -> None:
         self.transforms = list(transforms)
-        self.fuse = fuse
+        self.fuse, self.exact = fuse, exact
 
     def _warp_run(self, sample: Sample, run: Sequence[Transform], rng: np.random.Generator) -> Sample:
         """Draw the run's warps in order and resample once."""
@@ -352,20 +353,23 @@ class Compose:
         total = compose_warps(warps, (h, w))
         if total is None:
             return dict(sample)
-        return warp_sample(sample, total.a1, total.a2, total.out_hw, resize=total.resize)
+        return warp_sample(sample, total.a1, total.a2, total.out_hw, resize=total.resize, exact=self.exact)
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         run: list[Transform] = []
         for t in self.transforms:
-            if self.fuse and is_geometric(t):
+            if is_geometric(t):
                 run.append(t)
-                continue
-            sample = t(self._warp_run(sample, run, rng), rng)
+                if self.fuse:
+                    continue
+            sample = self._warp_run(sample, run, rng)
+            if not is_geometric(t):
+                sample = t(sample, rng)
             run = []
         return self._warp_run(sample, run, rng)
 
     def __repr__(self) -> str:
-        return f"Compose({self.transforms!r}, fuse={self.fuse})"
+        return f"Compose({self.transforms!r}, fuse={self.fuse}, exact={self.exact})"
 
 
 def _apply(plan: Warp | None, sample: Sample) -> Sample:

@@ -25,12 +25,14 @@ EXPECTED = {
     "labeling": ["pairs_per_s", "label_shard_s", "pure_model_s", "load_members_s", "overhead_vs_inference",
                  "overhead_first_shard", "bytes_per_pair", "roundtrip_max_abs_err"],
     "ray": ["sequential_s", "ray_s", "processes_s", "parallel_speedup", "overhead_vs_processes", "ray_init_s"],
-    "student_input": ["wall_s", "data_wait_s", "wait_fraction"],
+    "student_input": ["wall_s", "data_wait_s", "wait_fraction", "wait_fraction_64x96", "samples_per_s_per_core",
+                      "samples_per_s_per_core_demo", "samples_per_s_per_core_64x96", "first_batch_s"],
+    "teacher_input": ["wall_s", "data_wait_s", "wait_fraction", "first_batch_s", "step_ms"],
 }
 #: measures that are differences of times, so legitimately negative on a noisy machine (but > -1)
 SIGNED = {"overhead_vs_inference", "overhead_first_shard", "overhead_vs_processes", "max_abs_diff",
           "grad_max_abs_diff", "roundtrip_max_abs_err", "shard_vs_direct_max_abs_diff", "data_wait_s",
-          "wait_fraction"}
+          "wait_fraction", "wait_fraction_64x96", "first_batch_s"}
 
 
 def analytic_conv_flops(b, c_in, c_out, h, w, k, stride, pad, groups=1):

@@ -317,3 +317,60 @@ def test_hallucinated_occlusion():
     assert out.dtype == np.float32 and out.tolist() == [1.0, 0.0]
     with pytest.raises(ValueError, match=r"\(2,\).*\(3,\)"):
         T.hallucinated_occlusion(np.zeros(2), np.zeros(3))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# composed transforms: one resampling on the output grid equals the old chain up to interpolation
+
+def _chains(steps):
+    """(fused, old chain: one exact resampling per transform) of the same steps."""
+    return T.Compose(steps), T.Compose(steps, fuse=False, exact=True)
+
+
+def test_crop_and_flip_composed_equal_the_chain_bitwise(samples):
+    fused, chain = _chains([T.RandomFlip(horizontal=0.5, vertical=0.5), T.RandomCrop((64, 96))])
+    for k, s in enumerate(samples):
+        for seed in range(4):
+            a, b = fused(s, np.random.default_rng(seed)), chain(s, np.random.default_rng(seed))
+            for key in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw"):
+                assert np.array_equal(a[key], b[key]), (k, seed, key)
+
+
+def test_affine_downscale_crop_composed_equal_the_chain_up_to_interpolation(samples):
+    """Tolerance: images differ by one bilinear resampling (and area vs bilinear for the downscale), ≤ 0.01 mean
+    (measured ≤ 0.006); flows, on pixels confident in both, by ≤ 0.03 px median (OpenCV's 1/32-pixel lattice;
+    measured ≤ 0.022), ≤ 0.1 px at the 90th percentile and ≤ 0.25 px mean (motion edges move by under a pixel;
+    measured ≤ 0.12); confidence differs on ≤ 3 % of the pixels (its edges shift by up to a pixel; ≤ 1.5 %)."""
+    steps = [T.RandomAffine(rotation=8.0), T.RandomDownscale((0.7, 0.9), min_size=(64, 96)), T.RandomCrop((64, 96)),
+             T.ColorJitter()]
+    fused, chain = _chains(steps)
+    for k, s in enumerate(samples):
+        s = dict(s, conf_fw=s["conf_fw"].astype(np.float32))  # a float mask, as the student passes it
+        for seed in range(3):
+            a, b = fused(s, np.random.default_rng(seed)), chain(s, np.random.default_rng(seed))
+            assert a["img1"].shape == b["img1"].shape == (64, 96, 3)
+            for key in ("img1", "img2"):
+                assert np.abs(a[key] - b[key]).mean() <= 0.01, (k, seed, key)
+            for key, conf in (("flow_fw", "conf_fw"), ("flow_bw", "conf_bw")):
+                both = (a[conf] > 0.5) & (b[conf] > 0.5)
+                err = np.linalg.norm(a[key] - b[key], axis=-1)[both]
+                assert both.mean() > 0.5 and np.median(err) <= 0.03 and np.percentile(err, 90) <= 0.1, (k, seed, key)
+                assert err.mean() <= 0.25, (k, seed, key, err.mean())
+                assert ((a[conf] > 0.5) != (b[conf] > 0.5)).mean() <= 0.03, (k, seed, conf)
+                assert a[conf].dtype == b[conf].dtype and set(np.unique(a[conf])) <= {0, 1}
+            # the teacher's label is kept where the match leaves the crop, in the fused path too (issue 12 §1)
+            y, x = np.mgrid[0:64, 0:96]
+            tx = x + a["flow_fw"][..., 0]
+            leaves = (tx < -0.5) | (tx >= 95.5)
+            assert (a["conf_fw"][leaves] > 0.5).mean() > 0.5 or leaves.sum() == 0
+
+
+def test_fused_draws_are_the_chains(samples):
+    """The fused run draws the same numbers in the same order: a later colour step sees the same draws."""
+    steps = [T.RandomApply(T.RandomAffine(), p=0.5), T.RandomCrop((64, 96)), T.ColorJitter()]
+    fused, chain = _chains(steps)
+    for seed in range(6):
+        r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        fused(samples[0], r1)
+        chain(samples[0], r2)
+        assert r1.random() == r2.random()

@@ -1,0 +1,100 @@
+"""The input pipeline: batches built by worker processes are the batches of the in-process loader, bit for bit,
+and a run trained with workers resumes bitwise (the step names its samples and augmentation draws)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import benchmarks as bm
+from tasks import checkpoint as ckpt
+from tasks.batching import WorkerLoader, batch_loader, default_loader_workers
+from tasks.config import config_hash, load_config
+from tasks.errors import ConfigError, DataError
+from tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
+
+
+def _batches(make_batch, start, stop, workers):
+    loader = batch_loader(make_batch, start, stop, workers=workers)
+    try:
+        return [(step, batch) for step, batch in loader]
+    finally:
+        loader.close()
+
+
+def _assert_same(a, b):
+    assert [s for s, _ in a] == [s for s, _ in b]
+    for (_, x), (_, y) in zip(a, b):
+        assert x.keys() == y.keys()
+        for key in x:
+            assert torch.equal(x[key], y[key]), key
+
+
+@pytest.fixture(scope="module")
+def real_size_shard(tmp_path_factory):
+    path = tmp_path_factory.mktemp("shard") / "part-0.parquet"
+    return bm.write_input_shard(path, size=(120, 160), rows=6, seed=3)
+
+
+@pytest.mark.slow
+def test_student_batches_are_the_same_with_0_and_2_workers(real_size_shard):
+    cfg = load_config(preset="tiny", overrides=["student.crop=[48, 64]", "student.batch_size=3",
+                                                "student.transforms.superpixel_prob=1.0",
+                                                "student.transforms.affine_prob=1.0"])
+    objective = StudentObjective(cfg, ShardStream([real_size_shard["path"]], seed=5), seed=5)
+    inline = _batches(objective.make_batch, 2, 6, workers=0)
+    parallel = _batches(objective.make_batch, 2, 6, workers=2)
+    _assert_same(inline, parallel)
+    assert inline[0][1]["img1"].shape == (3, 3, 48, 64)
+    assert not torch.equal(inline[0][1]["img1"], inline[1][1]["img1"])  # steps differ
+
+
+def test_teacher_batches_are_the_same_with_0_and_2_workers():
+    cfg = load_config(preset="tiny", overrides=["train_data=[\"synthetic?split=train&n=6&size=64x96\"]"])
+    objective = TeacherObjective(cfg, open_training_data(cfg.train_data), seed=1)
+    _assert_same(_batches(objective.make_batch, 0, 5, workers=0), _batches(objective.make_batch, 0, 5, workers=2))
+
+
+def _fails_at_3(step):
+    if step == 3:
+        raise DataError(f"shard changed at step {step}; rerun `distillflow label`")
+    return {"x": torch.full((1,), float(step))}
+
+
+def test_a_worker_error_reaches_the_step_with_its_type_and_text():
+    loader = WorkerLoader(_fails_at_3, 0, 6, workers=2)
+    seen = []
+    with pytest.raises(DataError, match=r"^shard changed at step 3; rerun `distillflow label`$"):
+        for step, batch in loader:
+            seen.append((step, float(batch["x"])))
+    loader.close()
+    assert seen == [(0, 0.0), (1, 1.0), (2, 2.0)]
+    assert loader.wait_s >= 0
+
+
+def test_loader_workers_rule_and_config():
+    assert default_loader_workers(configured=3, device_type="cpu", num_cpus=1) == 3
+    assert default_loader_workers(configured=-1, device_type="cpu", num_cpus=8) == 0
+    assert 1 <= default_loader_workers(configured=-1, device_type="cuda", num_cpus=4) <= 3
+    a = load_config(preset="tiny")
+    b = load_config(preset="tiny", overrides=["student.loader_workers=2", "teacher.loader_workers=0"])
+    assert a.student.loader_workers == -1 and b.student.loader_workers == 2
+    assert config_hash(a, section="student") == config_hash(b, section="student")  # results do not depend on it
+    with pytest.raises(ConfigError, match="student.loader_workers"):
+        load_config(preset="tiny", overrides=["student.loader_workers=-2"])
+
+
+@pytest.mark.slow
+def test_teacher_trained_with_workers_resumes_bitwise_and_equals_the_in_process_run(tmp_path):
+    base = ["train_data=[\"synthetic?split=train&n=6&size=64x96\"]", "teacher.steps=4", "teacher.ckpt_every=2",
+            "teacher.batch_size=2"]
+    inline = train_teacher(load_config(preset="tiny", overrides=[*base, "teacher.loader_workers=0"]), 0,
+                           tmp_path / "inline")
+    cfg = load_config(preset="tiny", overrides=[*base, "teacher.loader_workers=2"])
+    part = train_teacher(cfg, 0, tmp_path / "split", stop_after=3)
+    rest = train_teacher(cfg, 0, tmp_path / "split")
+    assert not part.finished and rest.resumed_from == 2 and rest.finished
+    a = ckpt.load_model_weights(inline.checkpoints[-1])[0]
+    b = ckpt.load_model_weights(rest.checkpoints[-1])[0]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
