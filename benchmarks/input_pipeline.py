@@ -68,7 +68,10 @@ def write_input_frames(folder: str | Path, *, size: tuple[int, int], frames: int
 def samples_per_s_per_core(*, size: tuple[int, int], crop: tuple[int, int], rows: int, passes: int,
                            workdir: str | Path, transforms=None) -> dict:
     """One core (1 thread) building the student's batches of 4: every row of a fresh shard once per pass, so the
-    shard's read and PNG decode count as in a run (a row is decoded once per epoch); median of ``passes``."""
+    shard's read and PNG decode count as in a run (a row is decoded once per epoch); median of ``passes``.
+
+    Timed in CPU seconds of this process (``time.process_time``, OpenCV and torch held to one thread), so the
+    figure is what one core does, not what a shared machine's wall clock lets it do (``ms_per_sample_wall``)."""
     import cv2
     import torch
 
@@ -83,20 +86,22 @@ def samples_per_s_per_core(*, size: tuple[int, int], crop: tuple[int, int], rows
     threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    times = []
+    cpu, wall = [], []
     try:
         for k in range(passes):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             objective = StudentObjective(cfg, ShardStream([str(path)], seed=k), seed=k)
             for step in range(rows // 4):
                 objective.make_batch(step)
-            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+            wall.append(time.perf_counter() - t0)
     finally:
         torch.set_num_threads(threads)
         cv2.setNumThreads(cv_threads)
-    per_pass = float(np.median(times))
-    return {"samples_per_s_per_core": (rows // 4) * 4 / per_pass, "ms_per_sample": per_pass / ((rows // 4) * 4) * 1e3,
-            "size": list(size), "crop": list(crop)}
+    n = (rows // 4) * 4
+    per_pass = float(np.median(cpu))
+    return {"samples_per_s_per_core": n / per_pass, "ms_per_sample": per_pass / n * 1e3,
+            "ms_per_sample_wall": float(np.median(wall)) / n * 1e3, "size": list(size), "crop": list(crop)}
 
 
 def wait_fraction(result) -> float:

@@ -21,6 +21,7 @@ def bench_student_input(settings: BenchSettings, *, shards: Sequence[str], sha25
         rate = samples_per_s_per_core(size=size, crop=crop, rows=settings.input_rows, passes=settings.repeats,
                                       workdir=workdir)
         out[f"samples_per_s_per_core{name}"] = rate["samples_per_s_per_core"]
+        out[f"ms_per_sample_wall{name}"] = rate["ms_per_sample_wall"]
     real = write_input_shard(Path(workdir) / "student-real.parquet", size=settings.input_real_size,
                              rows=max(8, settings.student_batch * 2), seed=4)
     log(f"student_input: {settings.student_steps} steps, batch {settings.student_batch}, crop "

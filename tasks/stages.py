@@ -164,13 +164,21 @@ class ShardStream:
         starts = np.cumsum([0] + [self.counts[i] for i in order])
         return order, starts
 
+    @staticmethod
+    def _columns() -> list[str]:
+        """The columns training reads: all but the ensemble spread (a quarter of a row's bytes, unused here)."""
+        from tasks.shards import COLUMNS
+
+        return [c for c in COLUMNS if not c.startswith("spread")]
+
     def _rows(self, shard: int) -> list[dict]:
         from tasks.shards import read_shard, shard_rows
 
         if shard in self._cache:
             self._cache.move_to_end(shard)
             return self._cache[shard]
-        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard])))
+        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard],
+                                                                                columns=self._columns())))
         self._cache[shard] = rows
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -194,7 +202,7 @@ class ShardStream:
                             f"{digest[:16]}…, the label manifest records {self.sha256[shard][:16]}…; the student does "
                             f"not train on it. Rerun `distillflow run` (or `distillflow label`) to recompute it")
         try:
-            return pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+            return pq.read_table(pa.BufferReader(data), columns=self._columns(), page_checksum_verification=True)
         except (pa.ArrowException, OSError) as err:
             raise DataError(f"shard {location} cannot be read as Parquet ({err}); rerun `distillflow label`") from err
 
@@ -242,9 +250,8 @@ class StudentObjective:
         items = []
         for slot in range(b):
             row = self.stream.row(step * b + slot)
-            d = {k: row[k] for k in ("img1", "img2", "flow_fw", "flow_bw")}
-            d["conf_fw"] = row["conf_fw"].astype(np.float32)
-            d["conf_bw"] = row["conf_bw"].astype(np.float32)
+            # the teacher's binary confidence M goes through the transforms as bool (nearest, stays 0/1)
+            d = {k: row[k] for k in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw")}
             d = resize_to_at_least(d, self.crop)
             d = self.transform(d, item_rng(seed=self.seed, step=step, slot=slot))
             items.append({k: d[k] for k in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw")})

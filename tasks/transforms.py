@@ -127,12 +127,20 @@ def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
+@lru_cache(maxsize=8)
+def _pixel_grid32(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (x, y) float32 grid of an H×W output, cached (read-only)."""
+    x, y = (a.astype(np.float32) for a in _pixel_grid(h, w))
+    x.flags.writeable = y.flags.writeable = False
+    return x, y
+
+
 class _Grid:
     """The output grid of one frame under the affine ``a`` (old → new pixel), computed at the output size only:
     q, its source p = A⁻¹q in the old frame, nearest source indices, and slices when ``a`` is an integer map."""
 
-    def __init__(self, a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> None:
-        self.a, self.in_hw, self.out_hw = np.asarray(a, np.float64), in_hw, out_hw
+    def __init__(self, a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int], *, fast: bool) -> None:
+        self.a, self.in_hw, self.out_hw, self.fast = np.asarray(a, np.float64), in_hw, out_hw, fast
         self.slices = self._slices()
 
     def _slices(self) -> tuple[slice, slice] | None:
@@ -162,7 +170,16 @@ class _Grid:
     @cached_property
     def src_ok(self) -> np.ndarray:
         """A⁻¹q on the old frame's pixel area (all True for slices)."""
-        return np.ones(self.out_hw, bool) if self.slices is not None else geo.in_frame(*self.p, *self.in_hw)
+        if self.slices is not None:
+            return np.ones(self.out_hw, bool)
+        if self.fast:  # nearest with a 0 border: 1 exactly where A⁻¹q rounds onto a pixel, i.e. in_frame
+            return self._warp_nearest(np.ones(self.in_hw, np.uint8), border=cv2.BORDER_CONSTANT).view(bool)
+        return geo.in_frame(*self.p, *self.in_hw)
+
+    def _warp_nearest(self, field: np.ndarray, *, border: int) -> np.ndarray:
+        """cv2's nearest-neighbour resampling of a uint8 field on the output grid."""
+        h2, w2 = self.out_hw
+        return cv2.warpAffine(field, self.a, (w2, h2), flags=cv2.INTER_NEAREST, borderMode=border, borderValue=0)
 
     @cached_property
     def nearest(self) -> tuple[np.ndarray, np.ndarray]:
@@ -175,12 +192,15 @@ class _Grid:
         """The nearest old value at every output pixel (exact for slices)."""
         if self.slices is not None:
             return np.ascontiguousarray(field[self.slices])
+        if self.fast and field.ndim == 2 and field.dtype in (np.bool_, np.uint8):  # OpenCV, not index arrays
+            out = self._warp_nearest(np.ascontiguousarray(field).view(np.uint8), border=cv2.BORDER_REPLICATE)
+            return out.view(field.dtype)
         return field[self.nearest]
 
 
-def _grid(a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> _Grid:
-    """The output grid of the affine ``a`` (old → new pixel)."""
-    return _Grid(a, in_hw, out_hw)
+def _grid(a: np.ndarray, in_hw: tuple[int, int], out_hw: tuple[int, int], *, fast: bool) -> _Grid:
+    """The output grid of the affine ``a`` (old → new pixel); ``fast``: masks by OpenCV's nearest neighbour."""
+    return _Grid(a, in_hw, out_hw, fast=fast)
 
 
 def _resample(field: np.ndarray, a: np.ndarray, grid: _Grid, *, border: int) -> np.ndarray:
@@ -247,9 +267,9 @@ def _new_flow(flow: np.ndarray, grid: _Grid, a_src: np.ndarray, a_dst: np.ndarra
     out = wv if np.array_equal(lin, np.eye(2)) else wv @ lin.T.astype(np.float32)
     m = geo.compose(a_dst, geo.invert(a_src))
     if not np.allclose(m, [[1, 0, 0], [0, 1, 0]], rtol=0, atol=1e-12):
-        qx, qy = grid.q
-        d = m - np.array([[1.0, 0, 0], [0, 1.0, 0]])
-        out = out + np.stack(geo.apply_affine(d, qx, qy), axis=-1).astype(np.float32)  # M q − q
+        qx, qy = _pixel_grid32(*grid.out_hw)
+        d = (m - np.array([[1.0, 0, 0], [0, 1.0, 0]])).astype(np.float32)
+        out = out + np.stack(geo.apply_affine(d, qx, qy), axis=-1)  # M q − q
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
@@ -282,11 +302,12 @@ def warp_sample(sample: Sample, a1: np.ndarray, a2: np.ndarray, out_hw: tuple[in
     """
     h, w = check_sample(sample)
     out = dict(sample)
-    grid1, grid2 = _grid(a1, (h, w), out_hw), _grid(a2, (h, w), out_hw)
-    out["img1"] = _warp_image(sample["img1"], a1, grid1, resize=resize)
-    out["img2"] = _warp_image(sample["img2"], a2, grid2, resize=resize)
     valid = sample.get("valid")
     sparse = valid is not None and not bool(np.all(valid >= 1))  # bool, 0/1 integer or float valid alike
+    grid1 = _grid(a1, (h, w), out_hw, fast=not (exact or sparse))
+    grid2 = _grid(a2, (h, w), out_hw, fast=not exact)
+    out["img1"] = _warp_image(sample["img1"], a1, grid1, resize=resize)
+    out["img2"] = _warp_image(sample["img2"], a2, grid2, resize=resize)
     _direction(sample, out, flow_key="flow_fw", mask_keys=FRAME1_MASKS, a_src=a1, a_dst=a2, grid=grid1,
                sparse=sparse, exact=exact)
     _direction(sample, out, flow_key="flow_bw", mask_keys=FRAME2_MASKS, a_src=a2, a_dst=a1, grid=grid2,
@@ -590,14 +611,15 @@ class SuperpixelNoise:
     It runs on what the student sees (the output crop, after the geometric transforms). SLIC costs ~0.8 µs a
     pixel, so on a large crop it runs on the image area-shrunk by an integer factor f, chosen so that a segment
     still spans at least ``min_segment_pixels`` pixels there, and the labels are repeated back f×f (segment
-    borders on an f-pixel lattice): at 320×896 with 200 segments f = 3, ~8× cheaper; small crops keep f = 1.
+    borders on an f-pixel lattice): at 320×896 with 200 segments f = 4 (~15× cheaper, ~90 pixels a segment
+    there); small crops keep f = 1.
     """
 
     n_segments: int = 200
     n_min: int = 8
     n_max: int = 16
     compactness: float = 10.0
-    min_segment_pixels: int = 128
+    min_segment_pixels: int = 64
 
     def factor(self, h: int, w: int) -> int:
         """The integer shrink factor SLIC runs at for an H×W image (1 = full resolution)."""
