@@ -39,4 +39,6 @@ def bench_student_input(settings: BenchSettings, *, shards: Sequence[str], sha25
                 # wait fraction = (wait − first batch's wait) / (run time − the same), rows of real size
                 "wait_fraction": wait_fraction(result),
                 "wait_fraction_64x96": wait_fraction(small), "step_ms_64x96": small.wall_s / max(1, small.step) * 1e3})
+    # the same student step on rows of real size ÷ on 64×96 rows (almost pre-cropped): 1 when the input is hidden
+    out["step_time_vs_small_rows"] = out["step_ms"] / out["step_ms_64x96"]
     return out
