@@ -62,6 +62,9 @@ class StageConfig:
     #: data-parallel workers (teacher and student): 1 = one actor; N > 1 = a Ray Train job of N DDP workers that
     #: split each step's ``batch_size`` samples (the global batch) in N equal shares (orchestrator/ddp.py)
     workers: int = 1
+    #: processes building batches ahead of the step (0 = a thread of the training process; -1 = auto: 0 on CPU,
+    #: num_cpus − 1 on a GPU); batches are the same with any number, so it is not part of the config hash
+    loader_workers: int = -1
 
 
 @dataclass
@@ -368,6 +371,8 @@ def validate(cfg: Config) -> Config:
                f"in equal shares)")
     _check(cfg.finetune.workers == 1, "finetune.workers", cfg.finetune.workers,
            "1 (fine-tuning runs in one actor; teacher.workers and student.workers can be larger)")
+        _check(stage.loader_workers >= -1, f"{name}.loader_workers", stage.loader_workers,
+               ">= 0 worker processes, or -1 for auto (0 on CPU, num_cpus − 1 on a GPU)")
     t = cfg.teacher
     _check(t.count >= 1, "teacher.count", t.count, "at least 1")
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
@@ -471,7 +476,8 @@ def dump_yaml(cfg: Config) -> str:
 #: trains only the new one), resources
 _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
 for _stage in ("teacher", "student", "finetune"):
-    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "workers")}
+    _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "workers"),
+                  (_stage, "loader_workers")}
 _UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from models import build_model
 from tasks import checkpoint as ckpt
-from tasks.batching import Prefetcher, collate
+from tasks.batching import batch_loader, collate, default_loader_workers
 from tasks.config import Config, OptimConfig, StageConfig
 from tasks.errors import CheckpointError, NumericalError
 from tasks.storage import split_location
@@ -126,6 +126,8 @@ class TrainResult:
     #: seconds of the steps after this call's first (which carries one-off set-up: allocations, DDP's buckets), so
     #: loop_s / (steps run − 1) = one step's time
     loop_s: float = 0.0
+    #: the part of data_wait_s spent on the first batch (filling the input pipeline)
+    data_wait_first_s: float = 0.0
 
 
 @dataclass
@@ -259,7 +261,10 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     ema: float | None = None
     t_loop = time.perf_counter()
     t_first: float | None = None  # when this call's first step ended
-    prefetch = Prefetcher(make_batch, start, stop, depth=2)
+    workers = default_loader_workers(configured=stage.loader_workers, device_type=device.type,
+                                     num_cpus=stage.num_cpus)
+    prefetch = batch_loader(make_batch, start, stop, workers=workers, depth=2,
+                            pin_memory=device.type == "cuda")
     try:
         for step, batch in prefetch:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
@@ -315,7 +320,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
         prefetch.close()
     t_end = time.perf_counter()
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
-                       t_end - t_start, prefetch.wait_s, skipped, loop_s=t_end - (t_first or t_end))
+                       t_end - t_start, prefetch.wait_s, skipped, loop_s=t_end - (t_first or t_end),
+                       data_wait_first_s=prefetch.wait_first_s)
 
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:
