@@ -369,10 +369,10 @@ def validate(cfg: Config) -> Config:
         _check(stage.workers >= 1 and stage.batch_size % stage.workers == 0, f"{name}.workers", stage.workers,
                f"at least 1 and a divisor of {name}.batch_size = {stage.batch_size} (the global batch is split "
                f"in equal shares)")
-    _check(cfg.finetune.workers == 1, "finetune.workers", cfg.finetune.workers,
-           "1 (fine-tuning runs in one actor; teacher.workers and student.workers can be larger)")
         _check(stage.loader_workers >= -1, f"{name}.loader_workers", stage.loader_workers,
                ">= 0 worker processes, or -1 for auto (0 on CPU, num_cpus − 1 on a GPU)")
+    _check(cfg.finetune.workers == 1, "finetune.workers", cfg.finetune.workers,
+           "1 (fine-tuning runs in one actor; teacher.workers and student.workers can be larger)")
     t = cfg.teacher
     _check(t.count >= 1, "teacher.count", t.count, "at least 1")
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
