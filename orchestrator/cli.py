@@ -27,7 +27,8 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
                    help="config override, e.g. --set teacher.steps=200 (repeatable)")
     p.add_argument("--teachers", type=int, metavar="N", help="number of teachers (a larger N trains only the new ones)")
     p.add_argument("--allow-partial", action="store_true", help="label with the teachers finished so far")
-    p.add_argument("--force", action="store_true", help="reuse a run directory made with another config")
+    p.add_argument("--force", action="store_true", help="reuse a run directory made with another config; with "
+                   "`label`, also rewrite valid shards of an older format in the current one")
     p.add_argument("--address", help="Ray address to join (default: start a local Ray; 'auto' under ray job submit)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default from the config: 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")

@@ -63,7 +63,8 @@ def main(args: argparse.Namespace) -> int:
         elif args.command == "teachers":
             print(json.dumps(stage_teachers(cfg, run, board), indent=2))
         elif args.command == "label":
-            print(json.dumps(stage_labels(cfg, run, board, allow_partial=args.allow_partial), indent=2))
+            print(json.dumps(stage_labels(cfg, run, board, allow_partial=args.allow_partial,
+                                          rewrite_old_formats=args.force), indent=2))
         elif args.command == "student":
             print(json.dumps(stage_student(cfg, run, board), indent=2))
         elif args.command == "finetune":
@@ -292,17 +293,21 @@ def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> 
     return members
 
 
-def stage_labels(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False) -> dict:
-    """Pseudo-label the training data with the teacher ensemble (last checkpoints of every teacher)."""
+def stage_labels(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_partial: bool = False,
+                 rewrite_old_formats: bool = False) -> dict:
+    """Pseudo-label the training data with the teacher ensemble (last checkpoints of every teacher);
+    ``rewrite_old_formats`` (``distillflow label --force``): valid shards of an older format are rewritten too."""
     members = ensemble_members(cfg, run, allow_partial=allow_partial)
-    return label_with(cfg, run, board, members=members, folder=run.path("labels"), desc="pseudo-labels")
+    return label_with(cfg, run, board, members=members, folder=run.path("labels"), desc="pseudo-labels",
+                      rewrite_old_formats=rewrite_old_formats)
 
 
 def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members: list[str], folder: str,
-               desc: str) -> dict:
-    """Write the shards under ``folder`` that are missing, corrupt, or made by another ensemble; keep the rest."""
+               desc: str, rewrite_old_formats: bool = False) -> dict:
+    """Write the shards under ``folder`` that are missing, corrupt, made by another ensemble or with another
+    ``labels.frames`` (or, with ``rewrite_old_formats``, in an older format); keep the rest (format 1 included)."""
     from tasks.labeling import plan_shards, shard_metadata
-    from tasks.shards import validate_shard
+    from tasks.shards import FORMAT_VERSION, READABLE_FORMATS, validate_shard
 
     t0 = time.perf_counter()
     fingerprint = ckpt.checkpoint_fingerprint(members)
@@ -316,8 +321,9 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
         path = run.child(folder, name)
         prev = old.get(name)
         if prev and prev.get("status") == "done" and prev.get("items") == items and run.is_file(path):
-            problems = validate_shard(path, expected_sha256=prev.get("sha256"),
-                                      expected_fingerprint=fingerprint)
+            problems = validate_shard(path, expected_sha256=prev.get("sha256"), expected_fingerprint=fingerprint,
+                                      expected_frames=cfg.labels.frames,
+                                      formats=(FORMAT_VERSION,) if rewrite_old_formats else READABLE_FORMATS)
             if not problems:
                 shards.append(prev)
                 continue
@@ -369,15 +375,16 @@ def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, me
         actors.kill([actor])
 
 
-def _invalid_shards(run: RunDirectory, manifest: dict) -> list[str]:
-    """One line per shard of a label manifest that is missing or fails its sha256 / schema / fingerprint check."""
+def _invalid_shards(run: RunDirectory, manifest: dict, *, frames: str | None = None) -> list[str]:
+    """One line per shard of a label manifest that is missing or fails its sha256 / schema / fingerprint check (or,
+    given ``frames``, stores its frames otherwise)."""
     from tasks.shards import validate_shard
 
     bad = []
     for s in manifest.get("shards", []):
         path = run.path("labels", s["name"])
         problems = validate_shard(path, expected_sha256=s.get("sha256"),
-                                  expected_fingerprint=manifest.get("fingerprint"))
+                                  expected_fingerprint=manifest.get("fingerprint"), expected_frames=frames)
         if problems:
             bad.append(f"{path} ({'; '.join(problems)})")
     return bad
@@ -399,13 +406,13 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     status = _stage_status(out, expected, warn=lambda m: board.warn(f"student: {m}"))
     if status == "reused":
         return {"status": "reused", "steps": cfg.student.steps}
-    bad = _invalid_shards(run, manifest)
+    bad = _invalid_shards(run, manifest, frames=cfg.labels.frames)
     if bad:
         for line in bad:
             board.warn(f"student: shard {line} failed its check before training; relabelling it")
         stage_labels(cfg, run, board, allow_partial=allow_partial)  # recomputes exactly the invalid shards
         manifest = run.read_manifest(run.path("labels"))
-        bad = _invalid_shards(run, manifest)
+        bad = _invalid_shards(run, manifest, frames=cfg.labels.frames)
         if bad:
             raise DataError(f"pseudo-label shards still fail their check after relabelling: {'; '.join(bad)}; "
                             f"check the disk, delete {run.path('labels')} and rerun `distillflow run`")

@@ -90,6 +90,10 @@ class LabelConfig:
     max_in_flight: int = 2
     num_cpus: float = 1.0
     num_gpus: float = 0.0
+    #: ``embed``: the frames' PNG bytes in every shard (self-contained; object-store runs, the dataset not on every
+    #: node); ``reference``: a row keeps the dataset SPEC, the pair's index and each frame's sha256 and the student
+    #: reads the frames from the dataset (about 3.5 B/px less per pair; the dataset must be readable by the student)
+    frames: str = "embed"
 
 
 @dataclass
@@ -335,6 +339,7 @@ def validate(cfg: Config) -> Config:
            f"at most teacher.keep = {t.keep} (only that many checkpoints are kept)")
     _check(lb.shard_size >= 1, "labels.shard_size", lb.shard_size, "at least 1")
     _check(lb.max_in_flight >= 1, "labels.max_in_flight", lb.max_in_flight, "at least 1")
+    _check(lb.frames in ("embed", "reference"), "labels.frames", lb.frames, "'embed' or 'reference'")
     _check(cfg.ray.num_cpus >= 1, "ray.num_cpus", cfg.ray.num_cpus, "at least 1")
     if cfg.finetune.enabled:
         _check(len(cfg.finetune.data) > 0, "finetune.data", cfg.finetune.data,
@@ -410,6 +415,9 @@ _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
 for _stage in ("teacher", "student", "finetune"):
     _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every")}
 _UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
+#: where the frames are stored does not change what is trained (by reference, their sha256 is checked on reading); the
+#: labelling stage relabels shards whose frames mode differs from labels.frames
+_UNHASHED |= {("labels", "frames")}
 
 
 def _strip(data: dict, prefix: tuple = ()) -> dict:

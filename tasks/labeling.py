@@ -47,12 +47,13 @@ def member_name(location: str) -> str:
 
 
 def shard_metadata(cfg: Config, members: Sequence[str], fingerprint: str) -> dict[str, str]:
-    """The Parquet key-value metadata of every shard labelled by ``members`` (DESIGN §2; checked on read)."""
+    """The Parquet key-value metadata of every shard labelled by ``members`` (DESIGN §2; checked on read); the writer
+    adds the format, the quantisation grids and the counts of clipped values."""
     return {"distillflow.ensemble_fingerprint": fingerprint,
             "distillflow.config_hash": config_hash(cfg, section="labels"),
             "distillflow.alpha1": str(cfg.alpha1), "distillflow.alpha2": str(cfg.alpha2),
             "distillflow.members": json.dumps([member_name(m) for m in members]),
-            "distillflow.format": "1"}
+            "distillflow.frames": cfg.labels.frames}
 
 
 def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence], out_path: str,
@@ -77,8 +78,12 @@ def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence
         samples.append(s)
     t1 = time.perf_counter()
     rows = label_samples(ensemble, samples, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+    for row, (spec, index, _) in zip(rows, items):  # where a reader finds the frames (labels.frames = reference)
+        row["source"], row["sample_index"] = spec, int(index)
     t_label = time.perf_counter() - t1
+    t2 = time.perf_counter()
     info = write_shard(out_path, rows, metadata=metadata)
     confident = sum(float(r["conf_fw"].mean()) for r in rows) / max(1, len(rows))
-    return dict(info, load_s=t_load, label_s=t_label, total_s=time.perf_counter() - t0,
+    return dict(info, load_s=t_load, label_s=t_label, write_s=time.perf_counter() - t2,
+                total_s=time.perf_counter() - t0,
                 confident_fw=confident, members=len(members))

@@ -150,6 +150,7 @@ class ShardStream:
         self.seed = seed
         self._cache: OrderedDict[int, list[dict]] = OrderedDict()
         self._cache_size = cache
+        self._frames = None  # a FrameReader, made on the first shard whose frames are by reference
 
     def __len__(self) -> int:
         return self.n
@@ -161,12 +162,14 @@ class ShardStream:
         return order, starts
 
     def _rows(self, shard: int) -> list[dict]:
-        from tasks.shards import read_shard, shard_rows
+        from tasks.shards import FrameReader, read_shard, shard_rows
 
         if shard in self._cache:
             self._cache.move_to_end(shard)
             return self._cache[shard]
-        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard])))
+        self._frames = self._frames or FrameReader()
+        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard]),
+                               frames=self._frames))
         self._cache[shard] = rows
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

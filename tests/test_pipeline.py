@@ -81,14 +81,69 @@ def test_shard_reads_with_plain_pyarrow(tiny_run):
         table = pq.read_table(tiny_run / "labels" / entry["name"])          # no project code involved
         meta = table.schema.metadata
         assert meta[b"distillflow.ensemble_fingerprint"].decode() == manifest["fingerprint"]
-        flow = table.column("flow_fw").combine_chunks().to_numpy_ndarray()
+        assert meta[b"distillflow.format"] == b"2" and meta[b"distillflow.flow_scale"] == b"64"
+        flow = table.column("flow_fw").combine_chunks().to_numpy_ndarray() / 64   # int16 at 1/64 px → pixels
         conf = table.column("conf_fw").combine_chunks().to_numpy_ndarray()
         h, w = table.column("height")[0].as_py(), table.column("width")[0].as_py()
-        assert flow.shape == (table.num_rows, h, w, 2) and flow.dtype == np.float32
+        assert flow.shape == (table.num_rows, h, w, 2) and flow.dtype == np.float64
         assert conf.shape == (table.num_rows, h, w) and set(np.unique(conf)) <= {0, 1}
         assert np.isfinite(flow).all()
         ids += table.column("sample_id").to_pylist()
     assert len(ids) == len(set(ids)) == 16                                  # every pair exactly once
+
+
+def test_ray_data_reads_the_runs_labels_as_pyarrow_does(tiny_run):
+    """README: ``ray.data.read_parquet(RUN/labels)`` yields the flows, confidences and frames as NumPy arrays."""
+    import ray.data
+
+    labels = tiny_run / "labels"
+    rows = ray.data.read_parquet(str(labels), file_extensions=["parquet"]).take_all()
+    assert len(rows) == 16
+    by_id = {r["sample_id"]: r for r in rows}
+    table = pq.read_table(sorted(map(str, labels.glob("part-*.parquet"))))   # plain pyarrow, every shard
+    ids = table.column("sample_id").to_pylist()
+    for name in ("flow_fw", "flow_bw", "conf_fw", "conf_bw", "spread_fw", "spread_bw"):
+        want = table.column(name).combine_chunks().to_numpy_ndarray()
+        got = np.stack([by_id[i][name] for i in ids])
+        assert got.dtype == want.dtype and np.array_equal(got, want), name
+    assert [by_id[i]["img1_png"] for i in ids] == table.column("img1_png").to_pylist()
+
+
+def _to_format_1(run_dir: Path) -> None:
+    """Rewrite a run's shards as the code before format 2 wrote them (float32 tensors), manifest updated."""
+    from tasks.shards import shard_metadata, shard_rows, write_shard
+
+    manifest_path = run_dir / "labels" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    for entry in manifest["shards"]:
+        path = run_dir / "labels" / entry["name"]
+        meta = {k: v for k, v in shard_metadata(path).items() if k not in ("rows", "frames")}
+        info = write_shard(path, list(shard_rows(path)), metadata=meta, version="1")
+        entry.update(sha256=info["sha256"], bytes=info["bytes"])
+    manifest_path.write_text(json.dumps(manifest))
+
+
+def test_format_1_run_keeps_working_and_label_force_rewrites_it_in_format_2(tiny_run, tmp_path):
+    from tasks.shards import shard_metadata, shard_rows
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    _to_format_1(run_dir)
+    shards = sorted((run_dir / "labels").glob("part-*.parquet"))
+    old_rows = [r for p in shards for r in shard_rows(p)]
+    before = _snapshot(run_dir)
+    assert _run(run_dir) == 0                      # read, revalidated and reused: nothing recomputed
+    report = _report(run_dir)
+    assert report["recomputed"] == [] and report["stages"]["labels"]["computed"] == 0
+    assert _snapshot(run_dir) == before and all(shard_metadata(p)["format"] == "1" for p in shards)
+    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force"]) == 0
+    assert all(shard_metadata(p)["format"] == "2" for p in shards)
+    new_rows = [r for p in shards for r in shard_rows(p)]        # relabelled by the same ensemble: same labels
+    assert [r["sample_id"] for r in new_rows] == [r["sample_id"] for r in old_rows]
+    for a, b in zip(old_rows, new_rows):
+        assert np.abs(a["flow_fw"] - b["flow_fw"]).max() <= 1 / 128 and np.array_equal(a["img1"], b["img1"])
+    manifest = json.loads((run_dir / "labels" / "manifest.json").read_text())
+    assert all(s["status"] == "done" for s in manifest["shards"])
 
 
 def test_more_teachers_trains_only_the_new_one(tiny_run, tmp_path):

@@ -1,4 +1,5 @@
-"""Parquet pseudo-label shards: exact round trip, plain-pyarrow readability, metadata, validation, atomicity."""
+"""Parquet pseudo-label shards: round trip on the format-2 grids, the out-of-range rule, format 1 still read, frames by
+reference, plain-pyarrow and Ray Data readability, metadata, validation, atomicity."""
 
 from __future__ import annotations
 
@@ -41,20 +42,24 @@ def _rows(n: int = 3, size=(H, W), seed: int = 0) -> list[dict]:
     return rows
 
 
-def test_round_trip_exact(tmp_path):
+def test_round_trip_within_the_grid(tmp_path):
     rows = _rows()
     info = shards.write_shard(tmp_path / "labels" / "part-0.parquet", rows, metadata=META)
     path = tmp_path / "labels" / "part-0.parquet"
     data = path.read_bytes()
     assert info["path"] == str(path) and info["rows"] == 3 and info["bytes"] == len(data)
-    assert (info["height"], info["width"]) == (H, W)
+    assert (info["height"], info["width"]) == (H, W) and info["flow_clipped"] == 0
     assert info["sha256"] == hashlib.sha256(data).hexdigest()
     back = list(shards.shard_rows(shards.read_shard(path)))
     assert [r["sample_id"] for r in back] == [r["sample_id"] for r in rows]
     for src, got in zip(rows, back):
         assert got["source"] == src["source"] and (got["height"], got["width"]) == (H, W)
-        for key in ("flow_fw", "flow_bw", "spread_fw", "spread_bw"):
-            assert got[key].dtype == np.float32 and np.array_equal(got[key], src[key]), key
+        for key in ("flow_fw", "flow_bw"):  # int16 at 1/64 px: |error| ≤ 1/128 px, and exactly the grid point
+            assert got[key].dtype == np.float32
+            assert np.abs(got[key] - src[key]).max() <= 1 / 128, key
+            assert np.array_equal(got[key], np.rint(src[key] * 64) / 64), key
+        for key in ("spread_fw", "spread_bw"):  # uint8 at 1/16 px
+            assert got[key].dtype == np.float32 and np.abs(got[key] - src[key]).max() <= 1 / 32, key
         for key in ("conf_fw", "conf_bw"):
             assert got[key].dtype == bool and np.array_equal(got[key], src[key].astype(bool)), key
         # PNG is lossless: uint8 input comes back exactly, and k/255 floats too
@@ -62,6 +67,60 @@ def test_round_trip_exact(tmp_path):
         assert np.array_equal(np.rint(got["img1"] * 255).astype(np.uint8), src["img1"])
         assert np.array_equal(got["img1"], src["img1"].astype(np.float32) / np.float32(255))
         assert np.array_equal(got["img2"], src["img2"])
+        assert got["img1_sha256"] == hashlib.sha256(src["img1"].tobytes()).hexdigest()
+
+
+def test_flow_quantisation_bounds_and_grid():
+    rng = np.random.default_rng(4)
+    flow = rng.uniform(-511.9, 511.9, (50, 40, 2)).astype(np.float32)
+    flow[0, 0] = (32767 / 64, -32767 / 64)  # the range's ends are representable
+    q, clipped = shards.quantize_flow(flow)
+    assert q.dtype == np.int16 and not clipped.any()
+    back = shards.dequantize(q, 64)
+    assert np.abs(back - flow).max() <= 1 / 128 and np.array_equal(back[0, 0], flow[0, 0])
+    grid = np.arange(-32767, 32768, 97, dtype=np.float32)[:, None, None].repeat(2, axis=2) / 64
+    assert np.array_equal(shards.dequantize(shards.quantize_flow(grid)[0], 64), grid)  # grid points exact
+    spread, saturated = shards.quantize_spread(np.array([[0.0, 1 / 32 + 1e-4, 15.9, 16.0, 400.0]], np.float32))
+    assert spread.tolist() == [[0, 1, 254, 255, 255]] and saturated == 2  # 16.0 → 256 and 400 saturate
+
+
+def test_out_of_range_flow_is_clipped_marked_unconfident_and_counted(tmp_path):
+    rows = _rows(2)
+    rows[0]["flow_fw"][3, 4] = (600.0, 1.0)     # beyond +512 px in u
+    rows[0]["flow_fw"][5, 6] = (0.0, -9000.0)   # far beyond −512 px in v: no int16 wrap to a positive value
+    rows[1]["flow_bw"][0, 0] = (512.0, 0.0)     # 512·64 = 32768 > 32767: just out
+    for r in rows:
+        r["conf_fw"] = np.ones((H, W), np.uint8)
+        r["conf_bw"] = np.ones((H, W), np.uint8)
+    path = tmp_path / "clip.parquet"
+    info = shards.write_shard(path, rows, metadata=META)
+    assert info["flow_clipped"] == 3 and shards.shard_metadata(path)["flow_clipped"] == 3
+    back = list(shards.shard_rows(path))
+    assert np.array_equal(back[0]["flow_fw"][3, 4], [32767 / 64, 1.0])
+    assert np.array_equal(back[0]["flow_fw"][5, 6], [0.0, -32767 / 64])
+    assert np.array_equal(back[1]["flow_bw"][0, 0], [32767 / 64, 0.0])
+    for i, key, y, x in [(0, "conf_fw", 3, 4), (0, "conf_fw", 5, 6), (1, "conf_bw", 0, 0)]:
+        assert not back[i][key][y, x]
+    assert sum(int((~r[k]).sum()) for r in back for k in ("conf_fw", "conf_bw")) == 3  # nothing else touched
+
+
+def test_format_1_shards_still_read_and_validate(tmp_path):
+    rows = _rows(2)
+    path = tmp_path / "old.parquet"
+    info = shards.write_shard(path, rows, metadata=META, version="1")
+    table = pq.read_table(path)
+    assert table.schema.names == list(shards.COLUMNS_V1)
+    assert table.column("flow_fw").type.value_type == pa.float32()
+    assert shards.shard_metadata(path)["format"] == "1"
+    assert shards.validate_shard(path, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
+    assert shards.validate_shard(path, expected_frames="embed") == []  # format 1 embeds its frames
+    problems = shards.validate_shard(path, formats=(shards.FORMAT_VERSION,))  # what `label --force` asks
+    assert problems == ["format mismatch: distillflow.format is '1', expected '2'"]
+    back = list(shards.shard_rows(path))  # format 1 decodes to the very same kind of rows, exactly
+    for src, got in zip(rows, back):
+        for key in ("flow_fw", "flow_bw", "spread_fw", "spread_bw"):
+            assert got[key].dtype == np.float32 and np.array_equal(got[key], src[key]), key
+        assert got["conf_fw"].dtype == bool and np.array_equal(got["img2"], src["img2"])
 
 
 def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
@@ -72,10 +131,12 @@ def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
     assert table.schema.names == list(shards.COLUMNS)
     col = table.column("flow_fw").combine_chunks()
     assert col.type.extension_name == "arrow.fixed_shape_tensor"
-    assert list(col.type.shape) == [H, W, 2] and col.type.value_type == pa.float32()
+    assert list(col.type.shape) == [H, W, 2] and col.type.value_type == pa.int16()
     flows = col.to_numpy_ndarray()
     assert flows.shape == (2, H, W, 2)
-    assert np.array_equal(flows[1], rows[1]["flow_fw"])
+    assert np.abs(flows[1] / 64 - rows[1]["flow_fw"]).max() <= 1 / 128  # the README's one-line decode
+    spread = table.column("spread_fw").combine_chunks().to_numpy_ndarray() / 16
+    assert np.abs(spread[0] - rows[0]["spread_fw"]).max() <= 1 / 32
     # the raw storage (fixed-size list) is row-major H×W×2 too: readers without the extension get the same data
     raw = col.storage.flatten().to_numpy().reshape(2, H, W, 2)
     assert np.array_equal(raw, flows)
@@ -86,18 +147,20 @@ def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
     png = table.column("img1_png")[0].as_py()
     assert np.array_equal(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), rows[0]["img1"])
     meta = pq.read_metadata(path).metadata
-    assert meta[b"distillflow.format"] == b"1"
+    assert meta[b"distillflow.format"] == b"2" and meta[b"distillflow.flow_scale"] == b"64"
+    assert meta[b"distillflow.spread_scale"] == b"16" and meta[b"distillflow.frames"] == b"embed"
     assert meta[b"distillflow.ensemble_fingerprint"] == FINGERPRINT.encode()
     assert meta[b"distillflow.alpha1"] == b"0.01" and meta[b"distillflow.alpha2"] == b"0.5"
     assert meta[b"distillflow.config_hash"] == b"c0ffee"
     assert meta[b"distillflow.members"] == b'["t0/ckpt-00000100.pt", "t1/ckpt-00000100.pt"]'
     # metadata given already prefixed and string-encoded (as it is stored) gives the same file metadata
     prefixed = {"distillflow." + k: (json.dumps(v) if k == "members" else str(v)) for k, v in META.items()}
-    shards.write_shard(tmp_path / "same.parquet", rows, metadata=dict(prefixed, **{"distillflow.format": "1"}))
+    shards.write_shard(tmp_path / "same.parquet", rows, metadata=dict(prefixed, **{"distillflow.format": "9"}))
     assert pq.read_metadata(tmp_path / "same.parquet").metadata == pq.read_metadata(path).metadata
     typed = shards.shard_metadata(path)
-    assert typed == {"format": "1", "ensemble_fingerprint": FINGERPRINT, "config_hash": "c0ffee", "alpha1": 0.01,
-                     "alpha2": 0.5, "members": META["members"], "rows": 2}
+    assert typed == {"format": "2", "ensemble_fingerprint": FINGERPRINT, "config_hash": "c0ffee", "alpha1": 0.01,
+                     "alpha2": 0.5, "members": META["members"], "rows": 2, "flow_scale": 64, "spread_scale": 16,
+                     "frames": "embed", "flow_clipped": 0, "spread_saturated": 0}
 
 
 def test_validate_catches_problems(tmp_path):
@@ -209,7 +272,7 @@ def test_remote_shard_via_mock_uri():
     assert shards.validate_shard(location, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
     assert shards.shard_metadata(location)["stage"] == "teachers"
     back = list(shards.shard_rows(location, decode_images=False))
-    assert np.array_equal(back[1]["flow_bw"], rows[1]["flow_bw"])
+    assert np.abs(back[1]["flow_bw"] - rows[1]["flow_bw"]).max() <= 1 / 128
     assert isinstance(back[0]["img1_png"], bytes)
 
 
@@ -223,3 +286,91 @@ def test_flow_spread_reference():
     assert np.allclose(shards.flow_spread(members), ref, atol=1e-6)
     with pytest.raises(ValueError, match=r"N×H×W×2, got shape \(3, 4, 2\)"):
         shards.flow_spread(members[0])
+
+
+def _frames_folder(folder, n: int = 3, size=(H, W)) -> str:
+    """A frames:DIR dataset of ``n`` random PNG frames (n − 1 pairs); returns its SPEC."""
+    import cv2
+
+    folder.mkdir()
+    rng = np.random.default_rng(11)
+    for k in range(n):
+        cv2.imwrite(str(folder / f"f{k:02d}.png"), rng.integers(0, 256, (*size, 3), dtype=np.uint8))
+    return f"frames:{folder}"
+
+
+def _labelled_rows(spec: str) -> list[dict]:
+    """Shard rows for every pair of ``spec`` (flows etc. from _rows), with the dataset's frames and indices."""
+    from tasks.datasets import open_dataset
+
+    ds = open_dataset(spec)
+    rows = _rows(len(ds))
+    for i, row in enumerate(rows):
+        s = ds.images(i)
+        row.update(sample_id=s.sample_id, source=spec, sample_index=i, img1=s.img1, img2=s.img2)
+    return rows
+
+
+def test_frames_by_reference_read_from_the_dataset_and_a_changed_frame_is_refused(tmp_path):
+    import cv2
+
+    spec = _frames_folder(tmp_path / "frames")
+    rows = _labelled_rows(spec)
+    embedded, referenced = tmp_path / "embed.parquet", tmp_path / "ref.parquet"
+    shards.write_shard(embedded, rows, metadata=META)
+    shards.write_shard(referenced, rows, metadata=dict(META, frames="reference"))
+    table = pq.read_table(referenced)
+    assert table.column("img1_png").null_count == len(rows) and shards.shard_metadata(referenced)["frames"] == "reference"
+    assert referenced.stat().st_size < embedded.stat().st_size
+    assert shards.validate_shard(referenced, expected_frames="reference") == []
+    assert shards.validate_shard(referenced, expected_frames="embed")[0].startswith("frames mismatch")
+    frames = shards.FrameReader()  # the student keeps one reader (its datasets stay open)
+    for a, b in zip(shards.shard_rows(embedded), shards.shard_rows(referenced, frames=frames)):  # the same pixels
+        assert a["sample_id"] == b["sample_id"] and np.array_equal(a["img1"], b["img1"])
+        assert np.array_equal(a["img2"], b["img2"]) and np.array_equal(a["flow_fw"], b["flow_fw"])
+
+    # one pixel of the second frame changes (shared by both pairs): refused, naming the file
+    frame = tmp_path / "frames" / "f01.png"
+    original = frame.read_bytes()
+    pixels = cv2.imread(str(frame))
+    pixels[0, 0, 0] ^= 1
+    cv2.imwrite(str(frame), pixels)
+    with pytest.raises(DataError, match=r"frame .*f01\.png \(img2 of pair 'frames/f00'.* changed since it was labelled"):
+        list(shards.shard_rows(referenced, frames=frames))
+    assert len(list(shards.shard_rows(embedded))) == 2  # embedded frames do not depend on the dataset
+    frame.write_bytes(original)
+    assert len(list(shards.shard_rows(referenced, frames=frames))) == 2
+
+    (tmp_path / "frames" / "f02.png").unlink()  # a missing frame: an error naming it, never other pixels
+    with pytest.raises(DataError, match=r"references the frames of pair 'frames/f01' .*in dataset frames:.*f02\.png"):
+        list(shards.shard_rows(referenced, frames=frames))
+    with pytest.raises(DataError, match=r"dataset frames:.* has 1 pairs, the shard references pair 1"):
+        list(shards.shard_rows(referenced))  # reopened: the folder now holds one pair
+
+
+def test_frames_by_reference_need_the_sample_index(tmp_path):
+    rows = _rows(1)
+    with pytest.raises(ValueError, match="need each row's sample_index"):
+        shards.write_shard(tmp_path / "x.parquet", rows, metadata=dict(META, frames="reference"))
+    with pytest.raises(ValueError, match="frames = 'elsewhere'"):
+        shards.write_shard(tmp_path / "x.parquet", rows, metadata=dict(META, frames="elsewhere"))
+
+
+@pytest.mark.ray
+def test_ray_data_reads_a_label_folder_as_pyarrow_does(ray_session, tmp_path):
+    """The README's snippet: ``ray.data.read_parquet(RUN/labels)`` gives the flows, confidences and frames."""
+    import ray.data
+
+    labels = tmp_path / "labels"
+    for k in range(2):
+        shards.write_shard(labels / f"part-{k:05d}.parquet", _rows(2, seed=k), metadata=META)
+    (labels / "manifest.json").write_text("{}")  # a run's label folder holds its manifest too
+    ds = ray.data.read_parquet(str(labels), file_extensions=["parquet"])
+    got = ds.sort("sample_id").take_batch(4, batch_format="numpy")
+    table = pq.read_table(sorted(map(str, labels.glob("*.parquet"))))
+    table = table.sort_by("sample_id")
+    assert list(got["sample_id"]) == table.column("sample_id").to_pylist()
+    for name in shards.TENSOR_COLUMNS:
+        want = table.column(name).combine_chunks().to_numpy_ndarray()
+        assert got[name].dtype == want.dtype and np.array_equal(got[name], want), name
+    assert [bytes(b) for b in got["img1_png"]] == table.column("img1_png").to_pylist()
