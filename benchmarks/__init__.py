@@ -3,7 +3,7 @@ the Ray benchmark) and prints the report.
 
 - harness: settings (full and --quick), interleaved timing, paired ratios, targets, the table
 - flops: FLOP counting and the device's peak
-- train_step, inference, cost_volume, labeling, student_input: one benchmark each
+- train_step, inference, cost_volume, labeling, student_input, scale: one benchmark each
 - teacher_processes: the single-process and bare-process halves of the Ray benchmark
 
 Every figure is a ratio of quantities measured in the same run, so it holds on a shared, noisy machine.
@@ -15,7 +15,8 @@ from benchmarks.harness import (SECTIONS, TARGETS, BenchSettings, attach_targets
                                 cpu_name, demo_config, device_info, format_table, interleave, log, median,
                                 paired_ratio, synchronize, synthetic_spec, target_summary, timed)
 from benchmarks.inference import bench_inference, synthetic_pair
-from benchmarks.labeling import bench_labeling, make_checkpoints, read_flow_column
+from benchmarks.labeling import bench_labeling, make_checkpoints, read_flow_column, shard_bytes_per_pixel
+from benchmarks.scale import bench_scale, resident_mb
 from benchmarks.student_input import bench_student_input
 from benchmarks.teacher_processes import (ray_teacher_config, run_teacher_processes, run_teachers_parallel,
                                           run_teachers_sequential)

@@ -24,13 +24,19 @@ TARGETS: dict[tuple[str, str], tuple[str, float]] = {
     ("cost_volume", "speedup"): (">=", 2.0),
     ("cost_volume", "max_abs_diff"): ("<=", 1e-4),
     ("labeling", "overhead_vs_inference"): ("<=", 0.10),
+    ("labeling", "payload_bytes_per_pixel"): ("<=", 6.0),
+    ("labeling", "bytes_per_pixel"): ("<=", 10.0),
+    ("labeling", "flow_roundtrip_max_error"): ("<=", 1 / 128),
     ("ray", "parallel_speedup"): (">=", 1.2),
     ("ray", "overhead_vs_processes"): ("<=", 0.10),
     ("student_input", "wait_fraction"): ("<=", 0.05),
+    ("scale", "label_s_per_pair_ratio"): ("<=", 1.25),
+    ("scale", "student_step_ratio"): ("<=", 1.25),
+    ("scale", "reader_rss_growth_vs_data"): ("<=", 0.5),
 }
 
 #: the benchmark sections, in the order they run and print
-SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input")
+SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input", "scale")
 
 
 def log(message: str) -> None:
@@ -73,6 +79,13 @@ class BenchSettings:
     student_steps: int
     student_batch: int
     student_crop: tuple[int, int]
+    # scale: 1× = scale_pairs pairs of scale_size in shards of scale_shard_size, 10× the pairs; a network of
+    # scale_width labels (one member) and trains (scale_student_steps, batch student_batch) at both sizes
+    scale_pairs: int
+    scale_size: tuple[int, int]
+    scale_shard_size: int
+    scale_width: float
+    scale_student_steps: int
 
 
 def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
@@ -86,7 +99,8 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
             cost_volume_shape=(1, 64, 96, 320), cost_volume_repeats=3,
             label_teachers=2, label_members_per_teacher=2, label_width=0.25, label_size=(64, 96), label_pairs=4,
             teacher_steps=4, ray_repeats=1,
-            student_steps=4, student_batch=2, student_crop=(64, 96))
+            student_steps=4, student_batch=2, student_crop=(64, 96),
+            scale_pairs=2, scale_size=(48, 64), scale_shard_size=2, scale_width=0.25, scale_student_steps=6)
     return BenchSettings(
         quick=False, repeats=3, train_sizes=((96, 128), (256, 448)), train_batch=2, train_width=1.0,
         peak_matmul_n=8192 if cuda else 2048, peak_conv=(32, 256, 64, 64) if cuda else (4, 128, 64, 64),
@@ -94,7 +108,8 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
         cost_volume_shape=(1, 64, 96, 320), cost_volume_repeats=7,
         label_teachers=2, label_members_per_teacher=5, label_width=0.5, label_size=(96, 128), label_pairs=8,
         teacher_steps=60, ray_repeats=3,  # long enough that process start-up (~2 s) is not most of a run
-        student_steps=20, student_batch=4, student_crop=(80, 112))
+        student_steps=20, student_batch=4, student_crop=(80, 112),
+        scale_pairs=4, scale_size=(96, 128), scale_shard_size=2, scale_width=0.25, scale_student_steps=10)
 
 
 # ---------------------------------------------------------------------------------------------------------------

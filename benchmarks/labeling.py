@@ -33,16 +33,43 @@ def make_checkpoints(folder: str | Path, *, teachers: int, members_per_teacher: 
 
 
 def read_flow_column(path: str | Path, column: str) -> np.ndarray:
-    """A shard's tensor column as an N×… ndarray, read with plain pyarrow (no project code)."""
+    """A shard's tensor column as an N×… float ndarray in pixels, read with plain pyarrow (no project code): format 2
+    stores flows in 1/flow_scale px and spreads in 1/spread_scale px (the README's one-line decode)."""
     import pyarrow.parquet as pq
 
-    return pq.read_table(str(path)).column(column).combine_chunks().to_numpy_ndarray()
+    table = pq.read_table(str(path))
+    values = table.column(column).combine_chunks().to_numpy_ndarray()
+    meta = table.schema.metadata or {}
+    key = b"distillflow.flow_scale" if column.startswith("flow") else b"distillflow.spread_scale"
+    if column.startswith("conf") or key not in meta:
+        return values
+    return values / float(meta[key])
+
+
+#: the label payload: both flows, both confidences, both spreads
+PAYLOAD_COLUMNS = ("flow_fw", "flow_bw", "conf_fw", "conf_bw", "spread_fw", "spread_bw")
+
+
+def shard_bytes_per_pixel(path: str | Path) -> dict:
+    """Bytes per pixel per pair of a shard: the label payload (its column chunks, compressed) and the whole file."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_metadata(str(path))
+    table = pq.read_table(str(path), columns=["height", "width"])
+    pixels = int(sum(h * w for h, w in zip(table.column("height").to_pylist(), table.column("width").to_pylist())))
+    payload = 0
+    for g in range(meta.num_row_groups):
+        for c in range(meta.num_columns):
+            chunk = meta.row_group(g).column(c)
+            if chunk.path_in_schema.split(".")[0] in PAYLOAD_COLUMNS:
+                payload += chunk.total_compressed_size
+    return {"payload": payload / pixels, "shard": Path(path).stat().st_size / pixels}
 
 
 def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: str | Path) -> tuple[dict, dict]:
-    """Pairs/s of tasks.labeling.label_shard, its overhead over the members' bare forward passes, shard bytes per
-    pair and the float32 round trip. Returns (results, {"shards", "sha256", "members", "config"}) for the student
-    benchmark.
+    """Pairs/s of tasks.labeling.label_shard, its overhead over the members' bare forward passes, the shard's bytes
+    per pixel (label payload and whole file) and the round trip through its quantisation grids. Returns (results,
+    {"shards", "sha256", "members", "config"}) for the student benchmark.
 
     Rounds interleave: ``label`` (label_shard in a process that labelled before: members reused), ``load`` (loading
     the members afresh) and ``pure`` (the same forward passes on prepared tensors). A worker's first shard costs
@@ -102,17 +129,20 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
     overhead = median([(times["label"][i] - times["pure"][i]) / times["pure"][i] for i in rounds])
     first = median([(times["label"][i] + times["load"][i] - times["pure"][i]) / times["pure"][i] for i in rounds])
 
-    # float32 round trip through Parquet, read back with plain pyarrow (two pairs are enough)
+    # the round trip through the shard's grids (int16 at 1/64 px, uint8 at 1/16 px), read back with plain pyarrow
     few = samples[:2]
     rows = label_samples(loaded, few, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
     roundtrip_path = workdir / "labels-roundtrip" / "part-00000.parquet"
     write_shard(str(roundtrip_path), rows, metadata=metadata)
-    err = 0.0
-    for column in ("flow_fw", "flow_bw", "spread_fw", "spread_bw"):
-        stored = read_flow_column(roundtrip_path, column)
-        err = max(err, float(np.abs(stored.astype(np.float64) - np.stack([r[column] for r in rows])).max()))
-    relabel = max(float(np.abs(read_flow_column(shards[-1], c)[:len(few)] - np.stack([r[c] for r in rows])).max())
-                  for c in ("flow_fw", "flow_bw"))
+
+    def max_error(path: str | Path, columns: tuple[str, ...], n: int) -> float:
+        return max(float(np.abs(read_flow_column(path, c)[:n] - np.stack([r[c] for r in rows])).max())
+                   for c in columns)
+
+    flow_err = max_error(roundtrip_path, ("flow_fw", "flow_bw"), len(rows))
+    spread_err = max_error(roundtrip_path, ("spread_fw", "spread_bw"), len(rows))
+    relabel = max_error(shards[-1], ("flow_fw", "flow_bw"), len(few))
+    sizes = shard_bytes_per_pixel(shards[-1])
     last = stats[-1]
     results = {
         "members": len(members), "width": settings.label_width, "pairs": len(items),
@@ -122,8 +152,13 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
         "load_members_s": median(times["load"]),
         "overhead_vs_inference": overhead,
         "overhead_first_shard": first,
+        "write_s": last["write_s"],
         "bytes_per_pair": last["bytes"] / last["rows"],
-        "roundtrip_max_abs_err": err,
+        # bytes / (pairs · H · W): the label payload (flows, confidences, spreads) and the whole shard (frames too)
+        "payload_bytes_per_pixel": sizes["payload"],
+        "bytes_per_pixel": sizes["shard"],
+        "flow_roundtrip_max_error": flow_err,
+        "spread_roundtrip_max_error": spread_err,
         "shard_vs_direct_max_abs_diff": relabel,
     }
     forget_reused_members()

@@ -142,6 +142,7 @@ def run_benchmarks(*, quick: bool) -> dict:
         section("student_input", lambda: bm.bench_student_input(
             settings, shards=labelled["shards"], sha256=labelled["sha256"], init_checkpoint=labelled["members"][0],
             label_config=labelled["config"], workdir=work))
+        section("scale", lambda: bm.bench_scale(settings, device=device, workdir=work / "scale"))
     report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
     report["targets"] = bm.target_summary(report["benchmarks"])
     report["wall_s"] = time.perf_counter() - t_start

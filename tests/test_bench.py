@@ -1,5 +1,6 @@
 """`distillflow bench`: FLOP counting against analytic counts, the timing/ratio helpers, and one --quick run whose
-JSON must hold every benchmark with finite values, exact cost volume and an exact float32 shard round trip."""
+JSON must hold every benchmark with finite values, exact cost volume, the shard round trip within its grid and the
+scale section."""
 
 from __future__ import annotations
 
@@ -23,14 +24,19 @@ EXPECTED = {
     "inference": [],
     "cost_volume": ["fast_ms", "loop_ms", "speedup", "speedup_fwd_bwd", "max_abs_diff", "grad_max_abs_diff"],
     "labeling": ["pairs_per_s", "label_shard_s", "pure_model_s", "load_members_s", "overhead_vs_inference",
-                 "overhead_first_shard", "bytes_per_pair", "roundtrip_max_abs_err"],
+                 "overhead_first_shard", "bytes_per_pair", "payload_bytes_per_pixel", "bytes_per_pixel",
+                 "flow_roundtrip_max_error", "spread_roundtrip_max_error", "shard_vs_direct_max_abs_diff"],
     "ray": ["sequential_s", "ray_s", "processes_s", "parallel_speedup", "overhead_vs_processes", "ray_init_s"],
     "student_input": ["wall_s", "data_wait_s", "wait_fraction"],
+    "scale": ["label_s_per_pair_1x", "label_s_per_pair_10x", "label_s_per_pair_ratio", "student_step_ms_1x",
+              "student_step_ms_10x", "student_step_ratio", "reader_rss_growth_mb_10x", "decoded_data_mb_10x",
+              "reader_rss_growth_vs_data"],
 }
 #: measures that are differences of times, so legitimately negative on a noisy machine (but > -1)
 SIGNED = {"overhead_vs_inference", "overhead_first_shard", "overhead_vs_processes", "max_abs_diff",
-          "grad_max_abs_diff", "roundtrip_max_abs_err", "shard_vs_direct_max_abs_diff", "data_wait_s",
-          "wait_fraction"}
+          "grad_max_abs_diff", "flow_roundtrip_max_error", "spread_roundtrip_max_error", "shard_vs_direct_max_abs_diff",
+          "data_wait_s", "wait_fraction", "reader_rss_growth_mb_1x", "reader_rss_growth_mb_10x",
+          "reader_rss_growth_vs_data"}
 
 
 def analytic_conv_flops(b, c_in, c_out, h, w, k, stride, pad, groups=1):
@@ -185,8 +191,12 @@ def test_quick_bench_exactness_and_targets(quick_report):
     b = quick_report["benchmarks"]
     assert b["cost_volume"]["max_abs_diff"]["value"] <= 1e-4
     assert b["cost_volume"]["grad_max_abs_diff"] <= 1e-4
-    assert b["labeling"]["roundtrip_max_abs_err"] == 0.0  # float32 flows stored as they are
-    assert b["labeling"]["shard_vs_direct_max_abs_diff"] == 0.0
+    # format 2: flows on the 1/64 px grid, so within 1/128 px of the float labels, read back with plain pyarrow
+    assert 0 <= b["labeling"]["flow_roundtrip_max_error"]["value"] <= 1 / 128
+    assert 0 <= b["labeling"]["spread_roundtrip_max_error"] <= 1 / 32
+    assert b["labeling"]["shard_vs_direct_max_abs_diff"] <= 1 / 128
+    assert b["labeling"]["payload_bytes_per_pixel"]["value"] < b["labeling"]["bytes_per_pixel"]["value"]
+    assert b["scale"]["pairs_10x"] == 10 * b["scale"]["pairs_1x"] and b["scale"]["shards_10x"] > 2
     for (section, measure), (comparison, threshold) in bm.TARGETS.items():
         entry = b[section][measure]
         assert entry["target"] == f"{comparison} {threshold:g}"

@@ -1,5 +1,6 @@
 """Parquet pseudo-label shards: round trip on the format-2 grids, the out-of-range rule, format 1 still read, frames by
-reference, plain-pyarrow and Ray Data readability, metadata, validation, atomicity."""
+reference (and the student's reader on them), plain-pyarrow readability, metadata, validation, atomicity (Ray Data:
+tests/test_pipeline.py)."""
 
 from __future__ import annotations
 
@@ -320,7 +321,8 @@ def test_frames_by_reference_read_from_the_dataset_and_a_changed_frame_is_refuse
     shards.write_shard(embedded, rows, metadata=META)
     shards.write_shard(referenced, rows, metadata=dict(META, frames="reference"))
     table = pq.read_table(referenced)
-    assert table.column("img1_png").null_count == len(rows) and shards.shard_metadata(referenced)["frames"] == "reference"
+    assert table.column("img1_png").null_count == len(rows)
+    assert shards.shard_metadata(referenced)["frames"] == "reference"
     assert referenced.stat().st_size < embedded.stat().st_size
     assert shards.validate_shard(referenced, expected_frames="reference") == []
     assert shards.validate_shard(referenced, expected_frames="embed")[0].startswith("frames mismatch")
@@ -335,7 +337,7 @@ def test_frames_by_reference_read_from_the_dataset_and_a_changed_frame_is_refuse
     pixels = cv2.imread(str(frame))
     pixels[0, 0, 0] ^= 1
     cv2.imwrite(str(frame), pixels)
-    with pytest.raises(DataError, match=r"frame .*f01\.png \(img2 of pair 'frames/f00'.* changed since it was labelled"):
+    with pytest.raises(DataError, match=r"frame .*f01\.png \(img2 of pair 'frames/f00'.* changed since it was label"):
         list(shards.shard_rows(referenced, frames=frames))
     assert len(list(shards.shard_rows(embedded))) == 2  # embedded frames do not depend on the dataset
     frame.write_bytes(original)
@@ -356,21 +358,33 @@ def test_frames_by_reference_need_the_sample_index(tmp_path):
         shards.write_shard(tmp_path / "x.parquet", rows, metadata=dict(META, frames="elsewhere"))
 
 
-@pytest.mark.ray
-def test_ray_data_reads_a_label_folder_as_pyarrow_does(ray_session, tmp_path):
-    """The README's snippet: ``ray.data.read_parquet(RUN/labels)`` gives the flows, confidences and frames."""
-    import ray.data
 
-    labels = tmp_path / "labels"
-    for k in range(2):
-        shards.write_shard(labels / f"part-{k:05d}.parquet", _rows(2, seed=k), metadata=META)
-    (labels / "manifest.json").write_text("{}")  # a run's label folder holds its manifest too
-    ds = ray.data.read_parquet(str(labels), file_extensions=["parquet"])
-    got = ds.sort("sample_id").take_batch(4, batch_format="numpy")
-    table = pq.read_table(sorted(map(str, labels.glob("*.parquet"))))
-    table = table.sort_by("sample_id")
-    assert list(got["sample_id"]) == table.column("sample_id").to_pylist()
-    for name in shards.TENSOR_COLUMNS:
-        want = table.column(name).combine_chunks().to_numpy_ndarray()
-        assert got[name].dtype == want.dtype and np.array_equal(got[name], want), name
-    assert [bytes(b) for b in got["img1_png"]] == table.column("img1_png").to_pylist()
+def test_student_reader_takes_frames_by_reference_from_the_dataset(tmp_path):
+    from tasks.stages import ShardStream
+
+    spec = _frames_folder(tmp_path / "frames", n=4)
+    rows = _labelled_rows(spec)
+    paths, digests = [], []
+    for mode in ("embed", "reference"):
+        info = shards.write_shard(tmp_path / f"{mode}.parquet", rows, metadata=dict(META, frames=mode))
+        paths.append(str(tmp_path / f"{mode}.parquet"))
+        digests.append(info["sha256"])
+    embed = ShardStream(paths[:1], seed=3, sha256=digests[:1])
+    reference = ShardStream(paths[1:], seed=3, sha256=digests[1:])
+    for k in range(2 * len(rows)):  # the same rows in the same order, pixels from the dataset
+        a, b = embed.row(k), reference.row(k)
+        assert a["sample_id"] == b["sample_id"]
+        for key in ("img1", "img2", "flow_fw", "conf_bw", "spread_fw"):
+            assert np.array_equal(a[key], b[key]), key
+
+
+def test_labels_frames_setting_is_checked_and_keeps_the_run_config_hash():
+    from tasks.config import config_hash, load_config
+    from tasks.errors import ConfigError
+
+    embed, reference = load_config(preset="tiny"), load_config(preset="tiny", overrides=["labels.frames=reference"])
+    assert embed.labels.frames == "embed" and reference.labels.frames == "reference"
+    # where frames are stored does not change what is trained: a run directory made before format 2 reopens
+    assert config_hash(embed) == config_hash(reference)
+    with pytest.raises(ConfigError, match="labels.frames = 'elsewhere'"):
+        load_config(preset="tiny", overrides=["labels.frames=elsewhere"])
