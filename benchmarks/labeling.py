@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -64,6 +65,35 @@ def shard_bytes_per_pixel(path: str | Path) -> dict:
             if chunk.path_in_schema.split(".")[0] in PAYLOAD_COLUMNS:
                 payload += chunk.total_compressed_size
     return {"payload": payload / pixels, "shard": Path(path).stat().st_size / pixels}
+
+
+def ensemble_like(flow: np.ndarray, rng: np.random.Generator, *, members: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and spread of ``members`` noisy copies of ``flow`` (Gaussian noise blurred over σ = 2 px)."""
+    from tasks.shards import flow_spread
+
+    copies = np.stack([flow + 3 * cv2.GaussianBlur(rng.normal(scale=0.6, size=flow.shape).astype(np.float32),
+                                                   (0, 0), 2.0) for _ in range(members)])
+    return copies.mean(axis=0), flow_spread(copies)
+
+
+def label_rows(*, pairs: int, size: tuple[int, int], seed: int = 0) -> list[dict]:
+    """Shard rows of ``pairs`` synthetic scenes with ensemble-like labels: the scenes' exact forward and backward
+    flows plus smooth noise per member (10 members), their mean and spread, and 1 − the scenes' occlusion."""
+    from tasks.datasets import open_dataset
+
+    ds = open_dataset(f"synthetic?split=train&n={pairs}&size={size[0]}x{size[1]}")
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(pairs):
+        s = ds[i]
+        fw, spread_fw = ensemble_like(s.flow, rng)
+        bw, spread_bw = ensemble_like(s.flow_bw if s.flow_bw is not None else -s.flow, rng)
+        occ = s.occ if s.occ is not None else np.zeros(s.flow.shape[:2], bool)
+        occ_bw = s.occ_bw if s.occ_bw is not None else occ
+        rows.append({"sample_id": s.sample_id, "source": "synthetic", "sample_index": i, "img1": s.img1,
+                     "img2": s.img2, "flow_fw": fw, "flow_bw": bw, "conf_fw": (~occ).astype(np.uint8),
+                     "conf_bw": (~occ_bw).astype(np.uint8), "spread_fw": spread_fw, "spread_bw": spread_bw})
+    return rows
 
 
 def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: str | Path) -> tuple[dict, dict]:
@@ -142,7 +172,11 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
     flow_err = max_error(roundtrip_path, ("flow_fw", "flow_bw"), len(rows))
     spread_err = max_error(roundtrip_path, ("spread_fw", "spread_bw"), len(rows))
     relabel = max_error(shards[-1], ("flow_fw", "flow_bw"), len(few))
-    sizes = shard_bytes_per_pixel(shards[-1])
+    # bytes per pixel on ensemble-like labels (the random-weight members above predict nearly constant flows, which
+    # compress far better than a trained ensemble's), and on the labelled shard itself
+    realistic = workdir / "labels-size" / "part-00000.parquet"
+    write_shard(str(realistic), label_rows(pairs=settings.label_pairs, size=settings.label_size), metadata=metadata)
+    sizes, labelled = shard_bytes_per_pixel(realistic), shard_bytes_per_pixel(shards[-1])
     last = stats[-1]
     results = {
         "members": len(members), "width": settings.label_width, "pairs": len(items),
@@ -154,9 +188,10 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
         "overhead_first_shard": first,
         "write_s": last["write_s"],
         "bytes_per_pair": last["bytes"] / last["rows"],
-        # bytes / (pairs · H · W): the label payload (flows, confidences, spreads) and the whole shard (frames too)
+        # bytes / (pairs · H · W) of ensemble-like labels: the payload (flows, confidences, spreads), the whole shard
         "payload_bytes_per_pixel": sizes["payload"],
         "bytes_per_pixel": sizes["shard"],
+        "payload_bytes_per_pixel_random_members": labelled["payload"],
         "flow_roundtrip_max_error": flow_err,
         "spread_roundtrip_max_error": spread_err,
         "shard_vs_direct_max_abs_diff": relabel,

@@ -1,6 +1,5 @@
 """The measurement behind format 2's Parquet settings (docs/shard-format.md): bytes per pixel of each label column
-under each compression / encoding, on labels shaped like an ensemble's: the synthetic scenes' exact forward and
-backward flows plus per-member smooth noise (10 members), their mean, spread and the scenes' occlusion as confidence.
+under each compression / encoding, on ensemble-like labels (:func:`benchmarks.labeling.label_rows`).
 
 Run: ``python -m benchmarks.shard_encodings [--pairs 16 --size 128x192]`` (prints a table; a few minutes).
 """
@@ -10,38 +9,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-
-def ensemble_like(flow: np.ndarray, rng: np.random.Generator, *, members: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and spread of ``members`` noisy copies of ``flow`` (Gaussian noise blurred over σ = 2 px)."""
-    from tasks.shards import flow_spread
-
-    copies = np.stack([flow + 3 * cv2.GaussianBlur(rng.normal(scale=0.6, size=flow.shape).astype(np.float32),
-                                                   (0, 0), 2.0) for _ in range(members)])
-    return copies.mean(axis=0), flow_spread(copies)
-
-
-def label_rows(*, pairs: int, size: tuple[int, int], seed: int = 0) -> list[dict]:
-    """Shard rows of ``pairs`` synthetic scenes with ensemble-like labels."""
-    from tasks.datasets import open_dataset
-
-    ds = open_dataset(f"synthetic?split=train&n={pairs}&size={size[0]}x{size[1]}")
-    rng = np.random.default_rng(seed)
-    rows = []
-    for i in range(pairs):
-        s = ds[i]
-        fw, spread_fw = ensemble_like(s.flow, rng)
-        bw, spread_bw = ensemble_like(s.flow_bw if s.flow_bw is not None else -s.flow, rng)
-        occ = s.occ if s.occ is not None else np.zeros(s.flow.shape[:2], bool)
-        occ_bw = s.occ_bw if s.occ_bw is not None else occ
-        rows.append({"sample_id": s.sample_id, "source": "synthetic", "sample_index": i, "img1": s.img1,
-                     "img2": s.img2, "flow_fw": fw, "flow_bw": bw, "conf_fw": (~occ).astype(np.uint8),
-                     "conf_bw": (~occ_bw).astype(np.uint8), "spread_fw": spread_fw, "spread_bw": spread_bw})
-    return rows
+from benchmarks.labeling import label_rows, shard_bytes_per_pixel
 
 
 def column_bytes(values: np.ndarray, **options) -> tuple[int, float]:
@@ -84,12 +56,11 @@ def main(argv: list[str] | None = None) -> int:
                 except (pa.ArrowException, ValueError, OSError) as err:
                     cells.append(f"{enc} n/a ({str(err)[:40]})")
             print(f"  {name:13s} {codec}{level or '':<3} " + "  ".join(cells))
-    bench = __import__("benchmarks.labeling", fromlist=["shard_bytes_per_pixel"])
     meta = {"ensemble_fingerprint": "0" * 64, "config_hash": "0", "alpha1": 0.01, "alpha2": 0.5, "members": []}
     for version, frames in (("1", "embed"), ("2", "embed"), ("2", "reference")):
         path = f"/tmp/shard-encodings-{version}-{frames}.parquet"
         shards.write_shard(path, rows, metadata=dict(meta, frames=frames), version=version)
-        sizes = bench.shard_bytes_per_pixel(path)
+        sizes = shard_bytes_per_pixel(path)
         print(f"format {version} frames {frames:9s}: payload {sizes['payload']:.2f} B/px, shard {sizes['shard']:.2f}"
               f" B/px per pair")
     return 0
