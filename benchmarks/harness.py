@@ -100,7 +100,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
             label_teachers=2, label_members_per_teacher=2, label_width=0.25, label_size=(64, 96), label_pairs=4,
             teacher_steps=4, ray_repeats=1,
             student_steps=4, student_batch=2, student_crop=(64, 96),
-            scale_pairs=2, scale_size=(48, 64), scale_shard_size=2, scale_width=0.25, scale_student_steps=6)
+            scale_pairs=2, scale_size=(48, 64), scale_shard_size=2, scale_width=0.25, scale_student_steps=4)
     return BenchSettings(
         quick=False, repeats=3, train_sizes=((96, 128), (256, 448)), train_batch=2, train_width=1.0,
         peak_matmul_n=8192 if cuda else 2048, peak_conv=(32, 256, 64, 64) if cuda else (4, 128, 64, 64),
