@@ -156,7 +156,7 @@ class ShardStream:
         self.seed = seed
         self._cache: OrderedDict[int, list[dict]] = OrderedDict()
         self._cache_size = cache
-        self._frames = None  # a FrameReader, made on the first shard whose frames are by reference
+        self._frames = None  # one FrameReader for the stream (frames by reference: its datasets stay open)
 
     def __len__(self) -> int:
         return self.n
