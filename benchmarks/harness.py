@@ -30,13 +30,15 @@ TARGETS: dict[tuple[str, str], tuple[str, float]] = {
     ("ray", "parallel_speedup"): (">=", 1.2),
     ("ray", "overhead_vs_processes"): ("<=", 0.10),
     ("student_input", "wait_fraction"): ("<=", 0.05),
+    # 2 data-parallel workers take at most 0.6× the time of 1 per global step (≥ 83 % scaling efficiency)
+    ("ddp", "step_ratio"): ("<=", 0.6),
     ("scale", "label_s_per_pair_ratio"): ("<=", 1.25),
     ("scale", "student_step_ratio"): ("<=", 1.25),
     ("scale", "reader_rss_growth_vs_data"): ("<=", 0.5),
 }
 
 #: the benchmark sections, in the order they run and print
-SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input", "scale")
+SECTIONS = ("train_step", "inference", "cost_volume", "labeling", "ray", "student_input", "ddp", "scale")
 
 
 def log(message: str) -> None:
@@ -79,6 +81,10 @@ class BenchSettings:
     student_steps: int
     student_batch: int
     student_crop: tuple[int, int]
+    # ddp: one teacher of this many steps at this global batch on 1 and on 2 Ray Train workers, rounds
+    ddp_steps: int
+    ddp_batch: int
+    ddp_repeats: int
     # scale: 1× = scale_pairs pairs of scale_size in shards of scale_shard_size, 10× the pairs; a network of
     # scale_width labels (one member) and trains (scale_student_steps, batch student_batch) at both sizes
     scale_pairs: int
@@ -100,6 +106,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
             label_teachers=2, label_members_per_teacher=2, label_width=0.25, label_size=(64, 96), label_pairs=4,
             teacher_steps=4, ray_repeats=1,
             student_steps=4, student_batch=2, student_crop=(64, 96),
+            ddp_steps=4, ddp_batch=2, ddp_repeats=1,
             scale_pairs=2, scale_size=(48, 64), scale_shard_size=2, scale_width=0.25, scale_student_steps=4)
     return BenchSettings(
         quick=False, repeats=3, train_sizes=((96, 128), (256, 448)), train_batch=2, train_width=1.0,
@@ -109,6 +116,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
         label_teachers=2, label_members_per_teacher=5, label_width=0.5, label_size=(96, 128), label_pairs=8,
         teacher_steps=60, ray_repeats=3,  # long enough that process start-up (~2 s) is not most of a run
         student_steps=20, student_batch=4, student_crop=(80, 112),
+        ddp_steps=30, ddp_batch=4, ddp_repeats=2,
         scale_pairs=4, scale_size=(96, 128), scale_shard_size=2, scale_width=0.25, scale_student_steps=10)
 
 

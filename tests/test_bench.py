@@ -29,6 +29,7 @@ EXPECTED = {
                  "shard_vs_direct_max_abs_diff"],
     "ray": ["sequential_s", "ray_s", "processes_s", "parallel_speedup", "overhead_vs_processes", "ray_init_s"],
     "student_input": ["wall_s", "data_wait_s", "wait_fraction"],
+    "ddp": ["one_worker_step_s", "two_worker_step_s", "step_ratio", "scaling_efficiency"],
     "scale": ["label_s_per_pair_1x", "label_s_per_pair_10x", "label_s_per_pair_ratio", "student_step_ms_1x",
               "student_step_ms_10x", "student_step_ratio", "reader_rss_growth_mb_10x", "decoded_data_mb_10x",
               "reader_rss_growth_vs_data"],
