@@ -186,6 +186,7 @@ def run_benchmarks(*, quick: bool) -> dict:
         section("teacher_input", lambda: bm.bench_teacher_input(settings, label_config=labelled["config"],
                                                                  workdir=work))
         section("ddp", lambda: _ddp_section(settings, workdir=work / "ddp", device=device))
+        section("scale", lambda: bm.bench_scale(settings, device=device, workdir=work / "scale"))
     report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
     report["targets"] = bm.target_summary(report["benchmarks"])
     report["wall_s"] = time.perf_counter() - t_start

@@ -159,13 +159,14 @@ class ShardStream:
         self.seed = seed
         self._cache: OrderedDict[int, list[dict]] = OrderedDict()
         self._cache_size = cache
+        self._frames = None  # one FrameReader for the stream (frames by reference: its datasets stay open)
 
     def __len__(self) -> int:
         return self.n
 
     def __getstate__(self) -> dict:
-        """Pickled (to a loader worker) without its cache of decoded rows."""
-        return dict(self.__dict__, _cache=OrderedDict())
+        """Pickled (to a loader worker) without its cache of decoded rows and opened datasets."""
+        return dict(self.__dict__, _cache=OrderedDict(), _frames=None)
 
     def _epoch_plan(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
         rng = np.random.default_rng([self.seed, epoch, 15485863])
@@ -173,21 +174,15 @@ class ShardStream:
         starts = np.cumsum([0] + [self.counts[i] for i in order])
         return order, starts
 
-    @staticmethod
-    def _columns() -> list[str]:
-        """The columns training reads: all but the ensemble spread (a quarter of a row's bytes, unused here)."""
-        from tasks.shards import COLUMNS
-
-        return [c for c in COLUMNS if not c.startswith("spread")]
-
     def _rows(self, shard: int) -> list[dict]:
-        from tasks.shards import read_shard, shard_rows
+        from tasks.shards import FrameReader, read_shard, shard_rows
 
         if shard in self._cache:
             self._cache.move_to_end(shard)
             return self._cache[shard]
-        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard],
-                                                                                columns=self._columns())))
+        self._frames = self._frames or FrameReader()
+        rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard]),
+                               frames=self._frames))
         self._cache[shard] = rows
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -211,7 +206,7 @@ class ShardStream:
                             f"{digest[:16]}…, the label manifest records {self.sha256[shard][:16]}…; the student does "
                             f"not train on it. Rerun `distillflow run` (or `distillflow label`) to recompute it")
         try:
-            return pq.read_table(pa.BufferReader(data), columns=self._columns(), page_checksum_verification=True)
+            return pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
         except (pa.ArrowException, OSError) as err:
             raise DataError(f"shard {location} cannot be read as Parquet ({err}); rerun `distillflow label`") from err
 

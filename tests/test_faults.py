@@ -367,7 +367,7 @@ def test_kill_in_the_middle_of_a_write_never_exposes_a_partial_file(tmp_path):
     shard = folder / "part-00000.parquet"
     assert hashlib.sha256(shard.read_bytes()).hexdigest() == v1["sha256"], "the previous shard was damaged"
     assert validate_shard(str(shard), expected_sha256=v1["sha256"]) == []
-    assert np.all(read_shard(str(shard)).column("flow_fw").combine_chunks().to_numpy_ndarray() == 1.0)
+    assert np.all(read_shard(str(shard)).column("flow_fw").combine_chunks().to_numpy_ndarray() / 64 == 1.0)
     assert temp_files(folder), "the kill did not happen during the write"
     RunDirectory(tmp_path, tiny_config()).remove_stale_shards(folder, keep={shard.name})  # what a rerun does
     assert not temp_files(folder) and shard.exists()
@@ -551,7 +551,7 @@ def test_disk_full_mid_shard_keeps_previous_shard_and_rerun_completes(reference,
     existing, fresh = folder / entry["name"], folder / "part-09999.parquet"
     shutil.copy2(source, existing)
     before = existing.read_bytes()
-    failed = disk_full_after(monkeypatch, limit=50_000, match="part-")
+    failed = disk_full_after(monkeypatch, limit=5_000, match="part-")  # well inside a (compact) format-2 shard
     for path in (existing, fresh):
         with pytest.raises(OSError) as info:
             label_shard(to_dict(cfg), members, entry["items"], str(path), meta)
