@@ -58,8 +58,8 @@ def resize_flow(flow: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
     if (out_h, out_w) == (h, w):
         return flow
     out = F.interpolate(flow, size=(out_h, out_w), mode="bilinear", align_corners=False)
-    scale = flow.new_tensor([out_w / w, out_h / h]).view(1, 2, 1, 1)
-    return out * scale
+    # u·(W'/W), v·(H'/H) by Python scalars: no small host→device tensor per call
+    return torch.cat([out[:, :1] * (out_w / w), out[:, 1:] * (out_h / h)], dim=1)
 
 
 def upsample_flow(flow: torch.Tensor, factor: int = 2) -> torch.Tensor:

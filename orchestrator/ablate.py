@@ -29,6 +29,7 @@ from orchestrator import actors
 from orchestrator.driver import (collect_teachers, launch_teachers, resolve_config, stage_eval, stage_labels,
                                  stage_student, stage_teachers)
 from orchestrator.progress import ProgressBoard
+from orchestrator.resources import check_cluster_resources
 from orchestrator.rundir import RunDirectory
 from tasks.storage import RunFS
 
@@ -75,6 +76,7 @@ def run_ablation(args: argparse.Namespace) -> dict:
             cfg = _row_config(args, overrides)
             runs[folder] = (cfg, RunDirectory.open(root.join(folder), cfg, force=args.force))
     try:
+        check_cluster_resources(base_cfg, "ablate", log=board.warn)  # a stage no node can hold fails at once
         collect_teachers(board, [(f"{folder}/", launch_teachers(cfg, run, board, label=f"{folder}/"))
                                  for folder, (cfg, run) in runs.items() if folder != "one-teacher"])
         base_t0, own_t0 = root.join("base", "teachers", "t0"), root.join("one-teacher", "teachers", "t0")

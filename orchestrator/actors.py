@@ -57,6 +57,46 @@ def _loopback_only():
             ray_constants.ENABLE_RAY_CLUSTER = old
 
 
+#: CUDA_VISIBLE_DEVICES when this process first asked torch about CUDA: torch keeps that view for the process's
+#: life, whatever Ray sets for later calls (None: not asked yet; "" in the list: the variable was unset)
+_CUDA_VIEW: list[str] | None = None
+
+
+def assigned_device(requested: str = "auto") -> str:
+    """The torch device of this Ray worker: exactly what Ray gave it.
+
+    'cpu' when it asked Ray for no GPU, whatever CUDA_VISIBLE_DEVICES says (Ray 2.60 leaves the variable as the
+    node had it then), or when ``requested`` is 'cpu'; otherwise 'cuda:k' for its first assigned GPU, k its place in
+    the CUDA view this process started with. A GPU Ray declared but CUDA lacks (``ray.init(num_gpus=1)`` on a CPU
+    machine) gives 'cpu' under device 'auto' and a ConfigError under 'cuda'.
+    """
+    global _CUDA_VIEW
+    ids = [str(i) for i in ray.get_runtime_context().get_accelerator_ids().get("GPU", [])]
+    if requested == "cpu" or not ids:
+        return "cpu"  # never touches CUDA: a later GPU call in this worker still gets a clean view
+    import torch
+
+    if _CUDA_VIEW is None:
+        env = os.environ.get("CUDA_VISIBLE_DEVICES")
+        _CUDA_VIEW = [""] if env is None else [d.strip() for d in env.split(",") if d.strip()]
+    if not torch.cuda.is_available():
+        if requested.startswith("cuda"):
+            from tasks.errors import ConfigError
+
+            raise ConfigError(f"device = {requested!r}: Ray assigned GPU {ids[0]} to this worker but CUDA sees no "
+                              f"device there; use device=auto (CPU then) or check the node's CUDA driver")
+        return "cpu"
+    view = _CUDA_VIEW
+    if view == [""]:
+        index = int(ids[0])  # no CUDA_VISIBLE_DEVICES: torch numbers the node's GPUs as Ray does
+    elif ids[0] in view:
+        index = view.index(ids[0])
+    else:
+        raise RuntimeError(f"this worker process started CUDA seeing GPUs {','.join(view)} and Ray now assigns it GPU "
+                           f"{ids[0]}, which it cannot reach; a GPU task must not reuse such a worker")
+    return f"cuda:{index}"
+
+
 def _set_threads() -> int:
     """torch threads = the CPUs Ray assigned to this worker (a reused worker may hold a stale count)."""
     import torch
@@ -75,6 +115,7 @@ class _StageActor:
         from tasks.config import from_dict
 
         self.cfg = from_dict(cfg_dict)
+        self.cfg.device = assigned_device(self.cfg.device)  # the stage trains on exactly what Ray gave the actor
         self.threads = _set_threads()
         self._progress: dict | None = None
         self._lock = threading.Lock()
@@ -102,6 +143,10 @@ class _StageActor:
     def pid(self) -> int:
         """The worker process id (the fault-injection tests kill it)."""
         return os.getpid()
+
+    def placement(self) -> dict:
+        """Where this actor runs: its torch device, the GPU ids Ray assigned and CUDA_VISIBLE_DEVICES."""
+        return placement(self.cfg.device)
 
 
 @ray.remote(max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS, max_concurrency=2)
@@ -150,14 +195,38 @@ class StudentActor(_StageActor):
         return asdict(result)
 
 
-@ray.remote(max_retries=2)
-def label_shard_task(cfg_dict: dict, members: list[str], items: list[list], out_path: str,
-                     metadata: dict) -> dict:
+def placement(device: str) -> dict:
+    """{device, gpu_ids, cuda_visible_devices} of the calling worker (the placement tests and the GPU smoke check)."""
+    return {"device": device, "gpu_ids": [str(i) for i in ray.get_gpu_ids()],
+            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES")}
+
+
+def _label_shard(cfg_dict: dict, members: list[str], items: list[list], out_path: str, metadata: dict) -> dict:
     """Pseudo-label one shard: load the ensemble once, label its pairs, write the Parquet file atomically."""
     from tasks.labeling import label_shard
 
     _set_threads()
+    cfg_dict = dict(cfg_dict, device=assigned_device(cfg_dict.get("device", "auto")))
     return label_shard(cfg_dict, members, items, out_path, metadata)
+
+
+#: on CPU a worker labels shard after shard with the ensemble it loaded once (cached per process and device)
+label_shard_task = ray.remote(max_retries=2)(_label_shard)
+#: with GPUs every shard gets a fresh worker (Ray's own rule for tasks declared with GPUs, ``max_calls=1``): a reused
+#: worker keeps the CUDA view of its first call, so a later call on another GPU could not reach its own
+_label_shard_task_gpu = ray.remote(max_retries=2, num_gpus=1, max_calls=1)(_label_shard)
+
+
+def label_task(*, num_cpus: float, num_gpus: float):
+    """The labelling task with these resources (CPU-only tasks reuse their worker and its ensemble)."""
+    task = _label_shard_task_gpu if num_gpus > 0 else label_shard_task
+    return task.options(num_cpus=num_cpus, num_gpus=num_gpus)
+
+
+@ray.remote(max_retries=0)
+def placement_task(requested: str = "auto") -> dict:
+    """The placement of a task with the resources it was given (tests and the GPU smoke check)."""
+    return placement(assigned_device(requested))
 
 
 def kill(actors) -> None:

@@ -22,6 +22,7 @@ import ray
 
 from orchestrator import actors
 from orchestrator.progress import ProgressBoard
+from orchestrator.resources import check_cluster_resources
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
@@ -56,6 +57,7 @@ def main(args: argparse.Namespace) -> int:
     teacher_init(cfg, run, warn=board.warn)  # a missing init checkpoint fails here, before Ray starts
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
     try:
+        check_cluster_resources(cfg, args.command, log=board.warn)  # a stage no node can hold fails here, at once
         if args.command == "run":
             report = run_pipeline(cfg, run, board, allow_partial=args.allow_partial)
             print(run.format_results(report))
@@ -337,7 +339,7 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
         while queue or in_flight:
             while queue and len(in_flight) < cfg.labels.max_in_flight:
                 k = queue.pop(0)
-                task = actors.label_shard_task.options(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
+                task = actors.label_task(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
                 out_path = run.child(folder, shards[k]["name"])
                 ref = task.remote(cfg_dict, members, shards[k]["items"], out_path, metadata)
                 in_flight[ref] = k
@@ -360,8 +362,10 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 # Stage 2: the student actor
 
 def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, method: str, *call_args) -> dict:
-    actor = actors.StudentActor.options(num_cpus=cfg.student.num_cpus,
-                                        num_gpus=cfg.student.num_gpus).remote(to_dict(cfg))
+    """Run ``method`` of a StudentActor with the resources of its own stage (student, or finetune for the
+    fine-tuning stages) and follow it to the end."""
+    stage = cfg.student if method == "train" else cfg.finetune
+    actor = actors.StudentActor.options(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus).remote(to_dict(cfg))
     board.add(name, total=total, desc=name)
     try:
         return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]

@@ -7,13 +7,14 @@ import json
 import time
 
 import numpy as np
+import ray
 import torch
 
 from orchestrator.progress import ProgressBoard
 from orchestrator.report import figure_name
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
-from tasks.config import Config
+from tasks.config import Config, to_dict
 from tasks.errors import DistillFlowError
 
 
@@ -46,43 +47,73 @@ def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
 
 
 def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
-    """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}."""
+    """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}.
+
+    What the cache lacks is computed in one Ray task per benchmark (:func:`evaluate_task`) with the resources of the
+    models it evaluates (:func:`orchestrator.resources.eval_resources`), so a GPU cluster evaluates on a GPU, not on
+    the driver's node; the driver writes the cache and the figures as each task returns.
+    """
+    from orchestrator.resources import eval_resources
+
+    t_start = time.perf_counter()
+    cache_path = run.path("eval", "cache.json")
+    cache = run.read_json(cache_path) or {}
+    models = _models(cfg, run)
+    keys = {spec: {name: f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
+                   for name, paths in models.items()} for spec in cfg.eval_data}
+    ask = eval_resources(cfg)
+    task = _evaluate_task_gpu if ask["GPU"] > 0 else evaluate_task
+    cfg_dict = to_dict(cfg)
+    refs, computed, reused = {}, 0, 0
+    for spec in cfg.eval_data:
+        todo = [name for name in models if keys[spec][name] not in cache]
+        figure = run.path("vis", figure_name(spec))
+        if todo or not run.is_file(figure):
+            refs[spec] = task.options(num_cpus=ask["CPU"], num_gpus=ask["GPU"]).remote(cfg_dict, spec, models, todo)
+    results = []
+    for spec in cfg.eval_data:
+        fresh = {}
+        if spec in refs:
+            out = ray.get(refs[spec])
+            fresh = out["results"]
+            cache.update({keys[spec][name]: result for name, result in fresh.items()})
+            run.write_text(cache_path, json.dumps(cache))
+            run.write_bytes(run.path("vis", figure_name(spec)), out["figure"])
+        computed += len(fresh)
+        reused += len(models) - len(fresh)
+        for name in models:
+            result = cache[keys[spec][name]]
+            results.append({"dataset": spec, "model": name, "mean": result["mean"],
+                            "sequences": result["sequences"]})
+    return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
+
+
+def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: list[str]) -> dict:
+    """Evaluate the ``todo`` models on ``spec`` on this worker's device; with the flow figure of every model.
+    Returns {"results": {model: result}, "figure": PNG bytes}."""
+    from orchestrator.actors import _set_threads, assigned_device
+    from tasks.config import from_dict
     from tasks.datasets import open_dataset
     from tasks.evaluate import evaluate
     from tasks.train import choose_device
 
-    t_start = time.perf_counter()
-    torch.set_num_threads(max(1, cfg.ray.num_cpus))
-    device = choose_device(cfg.device)
-    cache_path = run.path("eval", "cache.json")
-    cache = run.read_json(cache_path) or {}
-    models = _models(cfg, run)
-    results, computed, reused = [], 0, 0
-    predictors: dict = {}
-    for spec in cfg.eval_data:
-        dataset = None
-        for name, paths in models.items():
-            key = f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
-            if key in cache:
-                reused += 1
-                result = cache[key]
-            else:
-                dataset = dataset or open_dataset(spec)
-                predictors.setdefault(name, _predictor(name, paths, cfg, device))
-                t0 = time.perf_counter()
-                result = evaluate(dataset, predictors[name], method=name)
-                result["wall_s"] = round(time.perf_counter() - t0, 2)
-                cache[key] = result
-                run.write_text(cache_path, json.dumps(cache))
-                computed += 1
-            results.append({"dataset": spec, "model": name, "mean": result["mean"],
-                            "sequences": result["sequences"]})
-        if dataset is not None or not run.is_file(run.path("vis", figure_name(spec))):
-            dataset = dataset or open_dataset(spec)
-            for name, paths in models.items():
-                predictors.setdefault(name, _predictor(name, paths, cfg, device))
-            run.write_bytes(run.path("vis", figure_name(spec)), figure_png(dataset[0], predictors))
-    return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
+    _set_threads()
+    cfg = from_dict(cfg_dict)
+    device = choose_device(assigned_device(cfg.device))
+    dataset = open_dataset(spec)
+    predictors = {name: _predictor(name, paths, cfg, device) for name, paths in models.items()}
+    results = {}
+    for name in todo:
+        t0 = time.perf_counter()
+        results[name] = evaluate(dataset, predictors[name], method=name)
+        results[name]["wall_s"] = round(time.perf_counter() - t0, 2)
+    return {"results": results, "figure": figure_png(dataset[0], predictors)}
+
+
+#: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)
+evaluate_task = ray.remote(max_retries=1)(_evaluate)
+#: with GPUs, a fresh worker per task (see orchestrator.actors.label_task)
+_evaluate_task_gpu = ray.remote(max_retries=1, num_gpus=1, max_calls=1)(_evaluate)
 
 
 def figure_png(sample, predictors: dict) -> bytes:

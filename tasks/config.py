@@ -19,6 +19,8 @@ from tasks.errors import ConfigError
 PHOTOMETRIC = ("census", "ssim", "brightness")
 SCHEDULES = ("constant", "disrupted")
 DEVICES = ("auto", "cpu", "cuda")
+#: a device name: one of DEVICES, or one CUDA device by index (``cuda:1``)
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
@@ -134,7 +136,11 @@ class RayConfig:
 
     address: str | None = None
     num_cpus: int = 2
-    num_gpus: int = 0
+    #: GPUs of a local Ray; None = as many as Ray detects (0 hides them all)
+    num_gpus: int | None = None
+    #: a cluster that autoscales: how long a stage may wait for the nodes its resources need (0 = the cluster is
+    #: fixed, a stage asking for more than any node has is an error at once)
+    resource_wait_s: float = 0.0
 
 
 @dataclass
@@ -293,7 +299,7 @@ def _check(cond: bool, where: str, value: Any, rule: str) -> None:
 def validate(cfg: Config) -> Config:
     """Range checks that a type check cannot do; raise ConfigError naming the key."""
     _check(cfg.preset in PRESETS, "preset", cfg.preset, f"one of {', '.join(PRESETS)}")
-    _check(cfg.device in DEVICES, "device", cfg.device, f"one of {', '.join(DEVICES)}")
+    _check(bool(_DEVICE.fullmatch(cfg.device)), "device", cfg.device, f"one of {', '.join(DEVICES)} or cuda:N")
     _check(0 <= cfg.alpha1 < 1, "alpha1", cfg.alpha1, "0 <= alpha1 < 1 (paper: 0.01)")
     _check(cfg.alpha2 >= 0, "alpha2", cfg.alpha2, "alpha2 >= 0 (paper: 0.5)")
     _check(len(cfg.train_data) > 0, "train_data", cfg.train_data, "at least one dataset SPEC")
@@ -336,6 +342,9 @@ def validate(cfg: Config) -> Config:
     _check(lb.shard_size >= 1, "labels.shard_size", lb.shard_size, "at least 1")
     _check(lb.max_in_flight >= 1, "labels.max_in_flight", lb.max_in_flight, "at least 1")
     _check(cfg.ray.num_cpus >= 1, "ray.num_cpus", cfg.ray.num_cpus, "at least 1")
+    _check(cfg.ray.num_gpus is None or cfg.ray.num_gpus >= 0, "ray.num_gpus", cfg.ray.num_gpus,
+           ">= 0, or null to detect the GPUs")
+    _check(cfg.ray.resource_wait_s >= 0, "ray.resource_wait_s", cfg.ray.resource_wait_s, ">= 0 seconds")
     if cfg.finetune.enabled:
         _check(len(cfg.finetune.data) > 0, "finetune.data", cfg.finetune.data,
                "labelled dataset SPECs when finetune.enabled is true")

@@ -80,8 +80,8 @@ def robust(x: torch.Tensor, *, eps: float = ROBUST_EPS, q: float = ROBUST_Q) -> 
 def _grey255(img: torch.Tensor) -> torch.Tensor:
     """Grey image ×255 (B×1×H×W) with weights (0.299, 0.587, 0.114)."""
     _check_4d("img", img, 3)
-    w = img.new_tensor(GREY_WEIGHTS).view(1, 3, 1, 1)
-    return (img * w).sum(dim=1, keepdim=True) * 255.0
+    r, g, b = GREY_WEIGHTS  # Python scalars: no small host→device tensor per call
+    return (img[:, 0:1] * r + img[:, 1:2] * g + img[:, 2:3] * b) * 255.0
 
 
 def census_transform(img: torch.Tensor, *, max_distance: int = CENSUS_MAX_DISTANCE) -> torch.Tensor:
@@ -93,10 +93,12 @@ def census_transform(img: torch.Tensor, *, max_distance: int = CENSUS_MAX_DISTAN
     if max_distance < 1:
         raise ValueError(f"max_distance must be >= 1, got {max_distance}")
     grey = _grey255(img)
-    n = 2 * max_distance + 1
-    # Each output channel of this one-hot kernel picks one neighbour of the zero-padded image.
-    kernel = torch.eye(n * n, dtype=grey.dtype, device=grey.device).view(n * n, 1, n, n)
-    neighbours = F.conv2d(grey, kernel, padding=max_distance)  # zero padding, as DDFlow's SAME conv
+    r, (h, w) = max_distance, grey.shape[-2:]
+    # Each channel is one neighbour, sliced out of the zero-padded image (as DDFlow's SAME conv pads): exact on
+    # every device, where a one-hot conv2d would run in TF32 on CUDA and shift the neighbours' values.
+    padded = F.pad(grey, (r, r, r, r))
+    neighbours = torch.cat([padded[:, :, dy:dy + h, dx:dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)],
+                           dim=1)
     d = neighbours - grey  # d = neighbour − centre
     return d / torch.sqrt(0.81 + d * d)  # t = d / sqrt(0.81 + d²)
 

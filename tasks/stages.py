@@ -78,7 +78,9 @@ class TeacherObjective:
 
 
 def _scalars(terms: dict) -> dict:
-    return {k: float(v) for k, v in terms.items() if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
+    """The scalar terms for the log, detached and left on the device (train() reads them only when it logs)."""
+    return {k: v.detach() if torch.is_tensor(v) else float(v) for k, v in terms.items()
+            if (torch.is_tensor(v) and v.numel() == 1) or isinstance(v, (int, float))}
 
 
 def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None) -> str:
@@ -266,7 +268,7 @@ class StudentObjective:
                     losses.distillation_loss(fw[level], downsample_flow(batch["flow_fw"], size), conf_fw)
                     + losses.distillation_loss(bw[level], downsample_flow(batch["flow_bw"], size), conf_bw))
             total = dis + s.smooth_weight * smooth
-            return total, {"dis": float(dis.detach()), "smooth": float(smooth.detach())}
+            return total, _scalars({"dis": dis, "smooth": smooth})
         # Variant 1: L2_1 = Lpho + Locc + 0.1·Lsmo; Locc over O' = clip(Õ − Oᵀ, 0, 1)
         pho_total, terms = losses.teacher_loss(img1, img2, fw[0], bw[0], photometric=s.photometric,
                                                smooth_weight=0.0, use_occlusion=True,
@@ -276,8 +278,7 @@ class StudentObjective:
         occ_loss = (losses.occlusion_distillation_loss(fw[0], batch["flow_fw"], occ_fw, 1 - batch["conf_fw"])
                     + losses.occlusion_distillation_loss(bw[0], batch["flow_bw"], occ_bw, 1 - batch["conf_bw"]))
         total = pho_total + occ_loss + s.smooth_weight * smooth
-        return total, {"pho": float(pho_total.detach()), "occ": float(occ_loss.detach()),
-                       "smooth": float(smooth.detach())}
+        return total, _scalars({"pho": pho_total, "occ": occ_loss, "smooth": smooth})
 
 
 def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoint: str | Path | None,
@@ -347,7 +348,7 @@ class SupervisedObjective:
     def loss(self, model, batch, step):
         fw, _ = predict_pair(model, batch["img1"], batch["img2"], input_norm=self.input_norm, both=False)
         sup = losses.supervised_loss(fw[0], batch["flow_fw"], batch["valid"])
-        return sup, {"sup": float(sup.detach())}
+        return sup, _scalars({"sup": sup})
 
 
 def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path, *,

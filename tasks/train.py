@@ -31,13 +31,15 @@ INPUT_NORMS = ("unit", "standardize")
 
 
 def choose_device(name: str = "auto") -> torch.device:
-    """'auto' → CUDA when available, else CPU."""
+    """'auto' → CUDA when available, else CPU; 'cpu', 'cuda' and 'cuda:N' as named ('cpu' never touches CUDA)."""
+    if name == "cpu":
+        return torch.device("cpu")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
+    if name.startswith("cuda") and not torch.cuda.is_available():
         from tasks.errors import ConfigError
 
-        raise ConfigError("device = 'cuda' but no CUDA device is visible; use device=auto or device=cpu")
+        raise ConfigError(f"device = {name!r} but no CUDA device is visible; use device=auto or device=cpu")
     return torch.device(name)
 
 
@@ -92,7 +94,7 @@ class Objective(Protocol):
         """The batch of ``step`` (deterministic in the step)."""
 
     def loss(self, model: torch.nn.Module, batch: dict[str, torch.Tensor], step: int) -> tuple[torch.Tensor, dict]:
-        """Scalar loss and a dict of float terms for the log."""
+        """Scalar loss and a dict of scalar terms for the log (floats, or 0-d tensors read when logged)."""
 
 
 @dataclass
@@ -209,21 +211,22 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
 
     model.train()
     bad_in_row = skipped = 0
-    last_loss: float | None = None
-    ema: float | None = None
+    last_loss: torch.Tensor | None = None  # kept on the device: read on the host only when logged or saved
+    ema: torch.Tensor | None = None
+    max_norm = stage.optim.grad_clip if stage.optim.grad_clip > 0 else math.inf
     t_loop = time.perf_counter()
     prefetch = Prefetcher(objective.make_batch, start, stop, depth=2)
+    benchmark = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = device.type == "cuda"  # fixed crops: cuDNN times its kernels once, then reuses
     try:
         for step, batch in prefetch:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
             loss, terms = objective.loss(model, batch, step)
             optimizer.zero_grad(set_to_none=True)
-            ok = bool(torch.isfinite(loss))
-            if ok:
+            if loss.requires_grad:  # a non-finite loss gives non-finite gradients: the one sync below checks both
                 loss.backward()
-                max_norm = stage.optim.grad_clip if stage.optim.grad_clip > 0 else math.inf
-                norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
-                ok = bool(torch.isfinite(norm))
+            norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+            ok = bool(torch.isfinite(loss.detach()) & torch.isfinite(norm))
             if not ok:
                 # NaN/Inf guard: the step is not applied; the model and its checkpoints stay as they were.
                 skipped += 1
@@ -243,8 +246,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
             scheduler.step()
             done_steps = step + 1
             if ok:
-                last_loss = float(loss.detach())
-                ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss
+                last_loss = loss.detach()
+                ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss  # device ops, no host sync
             # no checkpoint right after a skipped step (the last good one stays the newest), except the final one
             if (ok and done_steps % stage.ckpt_every == 0) or done_steps == total:
                 if not _params_finite(model):
@@ -255,16 +258,23 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
                 _write_state(fs, {"step": done_steps, "steps": total, "finished": done_steps >= total,
                                        "config_hash": extra.get("config_hash"), "stage": objective.name,
-                                       "loss": ema, "checkpoint": split_location(path)[1]})
+                                       "loss": _host(ema), "checkpoint": split_location(path)[1]})
             if on_progress and (done_steps % stage.log_every == 0 or done_steps == stop):
                 rate = (time.perf_counter() - t_loop) / max(1, done_steps - start)
-                on_progress(Progress(objective.name, done_steps, total, ema if ema is not None else math.nan,
+                ema_host = _host(ema)
+                on_progress(Progress(objective.name, done_steps, total, math.nan if ema_host is None else ema_host,
                                      rate * (total - done_steps),
                                      {k: float(v) for k, v in terms.items()}, done_steps >= total))
     finally:
+        torch.backends.cudnn.benchmark = benchmark
         prefetch.close()
-    return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
+    return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, _host(last_loss),
                        time.perf_counter() - t_start, prefetch.wait_s, skipped)
+
+
+def _host(value: torch.Tensor | None) -> float | None:
+    """A device scalar read on the host (one sync), or None."""
+    return None if value is None else float(value)
 
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:
@@ -312,5 +322,5 @@ def downsample_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Area-downsample a flow to ``size`` with vectors rescaled to the new pixel units."""
     h, w = flow.shape[-2:]
     out = F.interpolate(flow, size=size, mode="area")
-    scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
-    return out * scale
+    # u·(W'/W), v·(H'/H) by Python scalars: no small host→device tensor per call
+    return torch.cat([out[:, :1] * (size[1] / w), out[:, 1:] * (size[0] / h)], dim=1)
