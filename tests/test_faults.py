@@ -46,6 +46,7 @@ OVERRIDES = [
     "labels.shard_size=2", "labels.members_per_teacher=2",
     "student.steps=24", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=1",
     "student.log_every=1",
+    "device=cpu",  # the runs are compared bitwise: CUDA's atomics-based backward kernels are not deterministic
 ]
 FINAL = ckpt.checkpoint_name(10)
 #: the driver as the CLI runs it; one labelling task at a time (not hashed: the same run) so a kill lands mid-stage

@@ -64,7 +64,7 @@ def test_training_into_an_object_store_resumes_bitwise():
     """A teacher trained into mock:// in two calls (stopped after 3 steps) ends bitwise equal to one uninterrupted
     run; state.json and checkpoints live in the store."""
     torch.set_num_threads(1)
-    cfg = load_config(preset="tiny", overrides=["teacher.steps=6", "teacher.ckpt_every=3"])
+    cfg = load_config(preset="tiny", overrides=["teacher.steps=6", "teacher.ckpt_every=3", "device=cpu"])
     split = RunDirectory.open("mock://store/split", cfg)
     first = train_teacher(cfg, 0, split.teacher_dir(0), stop_after=3)
     assert first.step == 3 and read_state(split.teacher_dir(0))["step"] == 3

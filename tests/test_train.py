@@ -23,8 +23,9 @@ from tasks.stages import TeacherObjective, open_training_data, teacher_stage_has
 from tasks.synthetic import SyntheticScenes
 from tasks.train import build_stage_model, choose_device, seed_everything, train
 
+#: ``device=cpu``: these tests promise bitwise-equal resumes, which CUDA's atomics-based backward kernels do not give
 TINY = ["train_data=[\"synthetic?split=train&n=6&size=64x96\"]", "teacher.steps=8", "teacher.ckpt_every=2",
-        "teacher.log_every=2", "teacher.batch_size=2"]
+        "teacher.log_every=2", "teacher.batch_size=2", "device=cpu"]
 
 
 def tiny_cfg(*extra: str):
