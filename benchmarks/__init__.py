@@ -5,6 +5,7 @@ the Ray benchmark) and prints the report.
 - flops: FLOP counting and the device's peak
 - train_step, inference, cost_volume, labeling, student_input: one benchmark each
 - teacher_processes: the single-process and bare-process halves of the Ray benchmark
+- gpu_smoke: ``distillflow bench --gpu-smoke``'s checks that need no Ray (parity, steps, memory, checkpoints)
 
 Every figure is a ratio of quantities measured in the same run, so it holds on a shared, noisy machine.
 """
@@ -14,6 +15,7 @@ from benchmarks.flops import conv2d_flops, count_flops, matmul_flops, op_time_sh
 from benchmarks.harness import (SECTIONS, TARGETS, BenchSettings, attach_targets, bench_settings, check_target,
                                 cpu_name, demo_config, device_info, format_table, interleave, log, median,
                                 paired_ratio, synchronize, synthetic_spec, target_summary, timed)
+from benchmarks.gpu_smoke import run_gpu_smoke, skip_reason, smoke_ok
 from benchmarks.inference import bench_inference, synthetic_pair
 from benchmarks.labeling import bench_labeling, make_checkpoints, read_flow_column
 from benchmarks.student_input import bench_student_input

@@ -196,9 +196,13 @@ class StudentActor(_StageActor):
 
 
 def placement(device: str) -> dict:
-    """{device, gpu_ids, cuda_visible_devices} of the calling worker (the placement tests and the GPU smoke check)."""
+    """{device, gpu_ids, cuda_visible_devices, cuda_initialized} of the calling worker (the placement tests and the
+    GPU smoke check)."""
+    import torch
+
     return {"device": device, "gpu_ids": [str(i) for i in ray.get_gpu_ids()],
-            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES")}
+            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+            "cuda_initialized": bool(torch.cuda.is_initialized())}
 
 
 def _label_shard(cfg_dict: dict, members: list[str], items: list[list], out_path: str, metadata: dict) -> dict:

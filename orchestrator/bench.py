@@ -1,4 +1,6 @@
-"""``distillflow bench [--json] [--quick]``: the performance benchmarks (the `benchmarks` package) and the Ray one.
+"""``distillflow bench [--json] [--quick] [--gpu-smoke]``: the performance benchmarks (the `benchmarks` package) and
+the Ray one; ``--gpu-smoke`` instead runs the GPU smoke checks (benchmarks.gpu_smoke, plus Ray placement and the
+tiny pipeline on the GPU), skipped with the reason where there is no CUDA.
 
 The Ray benchmark compares, in interleaved rounds, two short teacher runs (a) one after the other in one fresh
 process with 2 torch threads, (b) as two ``TeacherActor``s in parallel with 1 CPU each, and (c) as two bare
@@ -148,9 +150,73 @@ def run_benchmarks(*, quick: bool) -> dict:
     return report
 
 
+def gpu_placement(*, gpus: float = 0.5) -> dict:
+    """Two tasks asking for ``gpus`` each and one asking for none, at once: each GPU task sees one device id and
+    runs on it; the CPU task sees none, stays on CPU and never starts CUDA."""
+    shared = [actors.placement_task.options(num_cpus=0.5, num_gpus=gpus).remote() for _ in range(2)]
+    cpu = actors.placement_task.options(num_cpus=0.5, num_gpus=0).remote()
+    out = {"gpu_tasks": ray.get(shared), "cpu_task": ray.get(cpu)}
+    out["ok"] = (all(len(p["gpu_ids"]) == 1 and p["device"].startswith("cuda") for p in out["gpu_tasks"])
+                 and out["cpu_task"]["device"] == "cpu" and not out["cpu_task"]["gpu_ids"]
+                 and not out["cpu_task"]["cuda_initialized"])
+    return out
+
+
+def gpu_tiny_pipeline(workdir: Path) -> dict:
+    """``distillflow run --preset tiny`` with every stage on the GPU (teachers 0.5 each, labels 0.5, student 1)."""
+    from orchestrator.cli import main as cli
+
+    run_dir = workdir / "tiny"
+    sets = ["teacher.num_gpus=0.5", "labels.num_gpus=0.5", "student.num_gpus=1"]
+    t0 = time.perf_counter()
+    code = cli(["run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress",
+                *[a for s in sets for a in ("--set", s)]])
+    out = {"exit_code": code, "wall_s": time.perf_counter() - t0}
+    if code == 0:
+        report = json.loads((run_dir / "report.json").read_text())
+        out["epe_all"] = {r["model"]: r["mean"].get("epe_all") for r in report["results"]}
+    out["ok"] = code == 0
+    return out
+
+
+def run_gpu_smoke() -> dict:
+    """``distillflow bench --gpu-smoke``: the checks of benchmarks.gpu_smoke, then Ray placement with fractional
+    GPUs and the tiny pipeline on the GPU; {"skipped": reason} on a machine without CUDA."""
+    from benchmarks import gpu_smoke
+
+    reason = gpu_smoke.skip_reason()
+    if reason is not None:
+        return {"skipped": reason, "ok": True}
+    t_start = time.perf_counter()
+    device = torch.device("cuda")
+    settings = bm.bench_settings(quick=False, device=device)
+    report = dict(bm.device_info(device), gpu_smoke=True)
+    with tempfile.TemporaryDirectory(prefix="distillflow-gpu-smoke-") as tmp:
+        work = Path(tmp)
+        checks = gpu_smoke.run_gpu_smoke(settings, device=device, workdir=work)
+        started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2), num_gpus=None)
+        try:
+            for name, fn in (("ray_placement", gpu_placement), ("tiny_pipeline", lambda: gpu_tiny_pipeline(work))):
+                bm.log(f"gpu-smoke: {name}")
+                t0 = time.perf_counter()
+                checks[name] = dict(fn(), bench_s=time.perf_counter() - t0)
+        finally:
+            if started:
+                ray.shutdown()
+    report["checks"] = checks
+    report["ok"] = gpu_smoke.smoke_ok(checks)
+    report["wall_s"] = time.perf_counter() - t_start
+    return report
+
+
 def main(args: argparse.Namespace) -> int:
     """Entry of ``distillflow bench``."""
     quick = bool(getattr(args, "quick", False))
+    if getattr(args, "gpu_smoke", False):
+        with stdout_to_stderr() as real_stdout:
+            report = run_gpu_smoke()
+            real_stdout.write(json.dumps(report, indent=None if getattr(args, "json", False) else 2) + "\n")
+        return 0 if report["ok"] else 1
     with stdout_to_stderr() as real_stdout:
         report = run_benchmarks(quick=quick)
         text = json.dumps(report, indent=None if getattr(args, "json", False) else 2) \

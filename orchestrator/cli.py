@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance benchmarks (ratios measured in one run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run of every benchmark)")
+    p.add_argument("--gpu-smoke", action="store_true",
+                   help="the GPU smoke checks instead (CPU/CUDA parity, steps and memory at 320×896, checkpoint "
+                        "round trip, Ray placement, the tiny pipeline on the GPU); skipped without CUDA")
     return parser
 
 

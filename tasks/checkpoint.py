@@ -113,7 +113,8 @@ def capture_rng() -> dict:
     version, internal, gauss_next = random.getstate()
     return {
         "torch": torch.get_rng_state(),
-        "cuda": [s.cpu() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else None,
+        # only a process that uses CUDA has a CUDA RNG to keep: asking any other would start CUDA on GPU 0
+        "cuda": [s.cpu() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_initialized() else None,
         "numpy": {"bit_generator": str(bit_gen), "key": torch.from_numpy(np.asarray(key, dtype=np.int64)),
                   "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
         "python": {"version": int(version), "state": [int(v) for v in internal],
@@ -128,7 +129,7 @@ def restore_rng(state: dict) -> None:
     try:
         torch.set_rng_state(rng["torch"].cpu().to(torch.uint8))
         cuda = rng.get("cuda")
-        if cuda and torch.cuda.is_available():
+        if cuda and torch.cuda.is_initialized():  # the trainer moved its model first; a CPU process skips it
             for device, s in enumerate(cuda[: torch.cuda.device_count()]):
                 torch.cuda.set_rng_state(s.cpu().to(torch.uint8), device)
         npy = rng["numpy"]

@@ -200,3 +200,34 @@ def test_quick_bench_exactness_and_targets(quick_report):
     assert header == ["benchmark", "measure", "value", "target", "ok"]
     for section, measure in bm.TARGETS:
         assert any(line.split()[:2] == [section, measure] for line in table.splitlines())
+
+
+def test_gpu_smoke_skips_cleanly_without_cuda(capfd):
+    """`distillflow bench --gpu-smoke` on a machine without CUDA: exit code 0 and one JSON object naming why."""
+    from orchestrator.cli import main as cli
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is here: the smoke run itself runs (minutes), not its skip")
+    assert cli(["bench", "--gpu-smoke", "--json"]) == 0
+    report = json.loads(capfd.readouterr().out)  # the bench writes its result to the real stdout (fd 1)
+    assert report["ok"] and "no CUDA device" in report["skipped"]
+
+
+@pytest.mark.slow
+def test_gpu_smoke_checks_run_end_to_end_at_tiny_sizes_on_cpu(tmp_path):
+    """The smoke checks' own code, CPU against CPU at tiny sizes: every check reports its figures and passes
+    (parity 0, the resume bitwise, the optimiser state on the device it was loaded to)."""
+    from benchmarks import gpu_smoke
+
+    cpu = torch.device("cpu")
+    settings = bm.bench_settings(quick=True, device=cpu)
+    report = gpu_smoke.run_gpu_smoke(settings, device=cpu, workdir=tmp_path, sizes=gpu_smoke.TINY)
+    assert set(report) == {"parity", "steps", "inference", "checkpoint", "student_input"}
+    assert all(report["parity"][k]["rel_diff"] == 0 for k in gpu_smoke.PARITY_RTOL)
+    assert report["steps"]["teacher"]["ms"] > 0 and report["steps"]["student"]["ms"] > 0
+    assert report["checkpoint"]["optimizer_state_on"] == {"cpu": ["cpu"]}
+    assert report["checkpoint"]["same_checkpoints"] and report["checkpoint"]["resume_weights_rel_diff"] == 0
+    assert 0 <= report["student_input"]["wait_fraction"] <= 1
+    assert gpu_smoke.smoke_ok(report)
+    report["parity"]["warp"]["ok"] = False
+    assert not gpu_smoke.smoke_ok(report)

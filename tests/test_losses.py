@@ -161,6 +161,25 @@ def test_census_transform_other_radius():
     np.testing.assert_allclose(t[1].numpy(), census_ref(a[1], r=1), atol=1e-10)
 
 
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_census_neighbours_are_exactly_the_shifted_grey_pixels(device):
+    """float32, on every device: channel k is d = g(y+dy, x+dx) − g(y, x) bit for bit (zero outside the image), as
+    the paper's census compares exact neighbours; a one-hot conv2d ran in TF32 on CUDA and shifted them."""
+    a, _ = _images(5)
+    img = torch.from_numpy(a.astype(np.float32)).to(device)
+    t = census_transform(img, max_distance=3)
+    g = (img[:, 0:1] * 0.299 + img[:, 1:2] * 0.587 + img[:, 2:3] * 0.114) * 255.0
+    padded = torch.zeros(B, 1, H + 6, W + 6, device=device)
+    padded[:, :, 3:3 + H, 3:3 + W] = g
+    for k in range(49):
+        dy, dx = divmod(k, 7)
+        d = padded[:, :, dy:dy + H, dx:dx + W] - g
+        assert torch.equal(t[:, k:k + 1], d / torch.sqrt(0.81 + d * d)), k
+
+
 def test_census_loss_with_mask_matches_reference():
     a, b = _images(0)
     m = _mask(1)
