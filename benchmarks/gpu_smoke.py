@@ -171,6 +171,53 @@ def student_step_fn(*, size: tuple[int, int], batch: int, width: float, device: 
     return step
 
 
+def saved_activation_bytes(forward: Callable[[], object], *, exclude: list[torch.Tensor] = ()) -> int:
+    """Bytes of the tensors autograd saves for backward while ``forward`` runs (each storage once, ``exclude``d
+    ones, e.g. the parameters, left out): the activation memory of a training step, the bulk of its peak."""
+    skip = {t.untyped_storage().data_ptr() for t in exclude}
+    seen: dict[int, int] = {}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in skip:
+            seen[storage.data_ptr()] = storage.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = forward()
+    del out
+    return sum(seen.values())
+
+
+def estimate_step_memory(kind: str, *, size: tuple[int, int], batch: int, width: float = 1.0,
+                         scale: float = 1.0) -> dict:
+    """An estimate of a training step's peak memory in GiB, counted on CPU: weights + gradients + Adam's two
+    moments (16 bytes per parameter) + the activations autograd saves (counted at ``size``, times ``scale``: counted
+    at a quarter of the pixels, scale = 4). Workspaces and the backward's transient buffers are not in it."""
+    from models import build_model
+    from tasks.stages import StudentObjective, TeacherObjective, open_training_data
+
+    cfg = demo_config([f"model.width={width}", f"teacher.crop=[{size[0]}, {size[1]}]",
+                       f"student.crop=[{size[0]}, {size[1]}]", f"teacher.batch_size={batch}",
+                       "train_data=" + json.dumps([synthetic_spec(n=max(2, batch), size=size)])])
+    torch.manual_seed(0)
+    model = build_model("irr_pwc", width=width).train()
+    params = list(model.parameters())
+    n = sum(p.numel() for p in params)
+    if kind == "teacher":
+        objective = TeacherObjective(cfg, open_training_data(cfg.train_data), seed=0)
+        data, step = objective.make_batch(0), cfg.teacher.steps
+    else:
+        objective, step = StudentObjective(cfg, None, seed=0), 0
+        h, w = size
+        data = {"img1": torch.rand(batch, 3, h, w), "img2": torch.rand(batch, 3, h, w),
+                "flow_fw": torch.randn(batch, 2, h, w), "flow_bw": torch.randn(batch, 2, h, w),
+                "conf_fw": torch.ones(batch, 1, h, w), "conf_bw": torch.ones(batch, 1, h, w)}
+    saved = saved_activation_bytes(lambda: objective.loss(model, data, step)[0], exclude=params) * scale
+    return {"parameters": n, "state_gib": 16 * n / 2**30, "activations_gib": saved / 2**30,
+            "estimated_peak_gib": (16 * n + saved) / 2**30}
+
+
 def check_steps(sizes: SmokeSizes, *, device: torch.device) -> dict:
     """Teacher and student step at batch ``sizes.batch`` and ``sizes.train``: ms per step and peak memory."""
     from benchmarks.train_step import teacher_step_fn
