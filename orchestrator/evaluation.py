@@ -1,5 +1,8 @@
 """Evaluation stage of the driver: teacher0, the ensemble, the student and the fine-tuned model on every benchmark,
-cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the flow pictures of the report."""
+cached per (model fingerprint, dataset) so a rerun recomputes nothing, plus the flow pictures of the report.
+
+The teachers are also reported as the paper reports them: each of the ensemble's members (2 teachers × 5
+checkpoints = 10 models) evaluated on its own, as mean ± std over the members (model ``teachers``)."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import numpy as np
 import ray
 import torch
 
+from orchestrator.members import ensemble_members
 from orchestrator.progress import ProgressBoard
 from orchestrator.report import figure_name
 from orchestrator.rundir import RunDirectory
@@ -20,8 +24,6 @@ from tasks.errors import DistillFlowError
 
 def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
     """{model name: checkpoint paths} for the models the run has (ensemble = all members)."""
-    from orchestrator.driver import ensemble_members
-
     out: dict[str, list[str]] = {}
     t0 = ckpt.latest_valid_checkpoint(run.teacher_dir(0))
     if t0 is not None:
@@ -46,12 +48,37 @@ def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
     return FlowPredictor(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
 
 
+def member_summary(results: list[dict]) -> dict:
+    """The ``teachers`` row from each member's own result: per metric the mean and the (population) std over the
+    members of their dataset means, and the members' count; a metric a member lacks is left out of both."""
+    mean, std = {}, {}
+    for key in dict.fromkeys(k for r in results for k in r["mean"]):
+        values = [float(r["mean"][key]) for r in results if r["mean"].get(key) is not None]
+        mean[key] = float(np.mean(values)) if values else None
+        std[key] = float(np.std(values)) if values else None
+    return {"mean": mean, "std": std, "members": len(results)}
+
+
+def _jobs(cfg: Config, spec: str, models: dict[str, list[str]]) -> list[tuple[str, str, list[str]]]:
+    """(cache key, model name, checkpoint paths) of every evaluation ``spec`` needs: each model, and each of the
+    ensemble's members on its own (name ``member``)."""
+    def key(name: str, paths: list[str]) -> str:
+        return f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
+
+    jobs = []
+    for name, paths in models.items():
+        jobs.append((key(name, paths), name, paths))
+        if name == "ensemble" and len(paths) > 1:
+            jobs.extend((key("member", [p]), "member", [p]) for p in paths)
+    return list({k: (k, n, p) for k, n, p in jobs}.values())
+
+
 def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
     """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}.
 
     What the cache lacks is computed in one Ray task per benchmark (:func:`evaluate_task`) with the resources of the
     models it evaluates (:func:`orchestrator.resources.eval_resources`), so a GPU cluster evaluates on a GPU, not on
-    the driver's node; the driver writes the cache and the figures as each task returns.
+    the driver's node; the driver writes the cache and the figure as each task returns.
     """
     from orchestrator.resources import eval_resources
 
@@ -59,38 +86,40 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
     cache_path = run.path("eval", "cache.json")
     cache = run.read_json(cache_path) or {}
     models = _models(cfg, run)
-    keys = {spec: {name: f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
-                   for name, paths in models.items()} for spec in cfg.eval_data}
+    jobs = {spec: _jobs(cfg, spec, models) for spec in cfg.eval_data}
     ask = eval_resources(cfg)
-    task = _evaluate_task_gpu if ask["GPU"] > 0 else evaluate_task
+    task = (_evaluate_task_gpu if ask["GPU"] > 0 else evaluate_task).options(num_cpus=ask["CPU"],
+                                                                             num_gpus=ask["GPU"])
     cfg_dict = to_dict(cfg)
-    refs, computed, reused = {}, 0, 0
+    refs = {}
     for spec in cfg.eval_data:
-        todo = [name for name in models if keys[spec][name] not in cache]
-        figure = run.path("vis", figure_name(spec))
-        if todo or not run.is_file(figure):
-            refs[spec] = task.options(num_cpus=ask["CPU"], num_gpus=ask["GPU"]).remote(cfg_dict, spec, models, todo)
-    results = []
+        todo = [job for job in jobs[spec] if job[0] not in cache]
+        if todo or not run.is_file(run.path("vis", figure_name(spec))):
+            refs[spec] = task.remote(cfg_dict, spec, models, todo)
+    results, computed, reused = [], 0, 0
     for spec in cfg.eval_data:
-        fresh = {}
         if spec in refs:
             out = ray.get(refs[spec])
-            fresh = out["results"]
-            cache.update({keys[spec][name]: result for name, result in fresh.items()})
+            cache.update(out["results"])
+            computed += len(out["results"])
             run.write_text(cache_path, json.dumps(cache))
             run.write_bytes(run.path("vis", figure_name(spec)), out["figure"])
-        computed += len(fresh)
-        reused += len(models) - len(fresh)
-        for name in models:
-            result = cache[keys[spec][name]]
+        reused += len(jobs[spec]) - (len(out["results"]) if spec in refs else 0)
+        of = {(name, tuple(paths)): cache[key] for key, name, paths in jobs[spec]}
+        for name, paths in models.items():
+            result = of[name, tuple(paths)]
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
                             "sequences": result["sequences"]})
+            if name == "ensemble" and len(paths) > 1:
+                # the paper's teachers: every member on its own, mean ± std over the members
+                members = [of["member", (p,)] for p in paths]
+                results.append({"dataset": spec, "model": "teachers", **member_summary(members)})
     return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
 
 
-def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: list[str]) -> dict:
-    """Evaluate the ``todo`` models on ``spec`` on this worker's device; with the flow figure of every model.
-    Returns {"results": {model: result}, "figure": PNG bytes}."""
+def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: list[tuple[str, str, list[str]]]) -> dict:
+    """Run the ``todo`` evaluations (cache key, model name, paths) of ``spec`` on this worker's device and draw the
+    flow figure of every model. Returns {"results": {cache key: result}, "figure": PNG bytes}."""
     from orchestrator.actors import _set_threads, assigned_device
     from tasks.config import from_dict
     from tasks.datasets import open_dataset
@@ -103,10 +132,11 @@ def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: lis
     dataset = open_dataset(spec)
     predictors = {name: _predictor(name, paths, cfg, device) for name, paths in models.items()}
     results = {}
-    for name in todo:
+    for key, name, paths in todo:
+        predictor = predictors[name] if name in models else _predictor(name, paths, cfg, device)
         t0 = time.perf_counter()
-        results[name] = evaluate(dataset, predictors[name], method=name)
-        results[name]["wall_s"] = round(time.perf_counter() - t0, 2)
+        results[key] = evaluate(dataset, predictor, method=name)
+        results[key]["wall_s"] = round(time.perf_counter() - t0, 2)
     return {"results": results, "figure": figure_png(dataset[0], predictors)}
 
 
