@@ -214,22 +214,25 @@ def _label_shard(cfg_dict: dict, members: list[str], items: list[list], out_path
     return label_shard(cfg_dict, members, items, out_path, metadata)
 
 
-#: on CPU a worker labels shard after shard with the ensemble it loaded once (cached per process and device)
+#: a worker labels shard after shard with the ensemble it loaded once (cached per process and device)
 label_shard_task = ray.remote(max_retries=2)(_label_shard)
-#: with GPUs every shard gets a fresh worker (Ray's own rule for tasks declared with GPUs, ``max_calls=1``): a reused
-#: worker keeps the CUDA view of its first call, so a later call on another GPU could not reach its own
+#: a fresh worker per shard (Ray's own rule for tasks declared with GPUs, ``max_calls=1``): a reused worker keeps the
+#: CUDA view of its first call, so on a node with several GPUs a later call on another GPU could not reach its own
 _label_shard_task_gpu = ray.remote(max_retries=2, num_gpus=1, max_calls=1)(_label_shard)
 
 
-def label_task(*, num_cpus: float, num_gpus: float):
-    """The labelling task with these resources (CPU-only tasks reuse their worker and its ensemble)."""
-    task = _label_shard_task_gpu if num_gpus > 0 else label_shard_task
+def label_task(*, num_cpus: float, num_gpus: float, reuse_gpu_workers: bool = False):
+    """The labelling task with these resources. CPU tasks reuse their worker and its ensemble; GPU tasks too when
+    ``reuse_gpu_workers`` (every node has at most one GPU, so a worker always gets the same one), else each shard
+    gets a fresh worker."""
+    task = label_shard_task if num_gpus == 0 or reuse_gpu_workers else _label_shard_task_gpu
     return task.options(num_cpus=num_cpus, num_gpus=num_gpus)
 
 
-@ray.remote(max_retries=0)
+@ray.remote(max_retries=0, max_calls=1)
 def placement_task(requested: str = "auto") -> dict:
-    """The placement of a task with the resources it was given (tests and the GPU smoke check)."""
+    """The placement of a task with the resources it was given (tests and the GPU smoke check), in a fresh worker
+    (its CUDA query must not pin the view of a worker that later runs on another GPU)."""
     return placement(assigned_device(requested))
 
 

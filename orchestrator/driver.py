@@ -23,7 +23,7 @@ import ray
 from orchestrator import actors
 from orchestrator.members import ensemble_members, teacher_init
 from orchestrator.progress import ProgressBoard
-from orchestrator.resources import check_cluster_resources
+from orchestrator.resources import check_cluster_resources, gpu_workers_reusable
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
@@ -276,13 +276,14 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 
     board.add(desc, total=len(plan), desc=desc, initial=len(plan) - len(todo))
     cfg_dict = to_dict(cfg)
+    task = actors.label_task(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus,
+                             reuse_gpu_workers=gpu_workers_reusable(cfg))  # the ensemble cached per worker and device
     in_flight: dict = {}
     queue = list(todo)
     try:
         while queue or in_flight:
             while queue and len(in_flight) < cfg.labels.max_in_flight:
                 k = queue.pop(0)
-                task = actors.label_task(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
                 out_path = run.child(folder, shards[k]["name"])
                 ref = task.remote(cfg_dict, members, shards[k]["items"], out_path, metadata)
                 in_flight[ref] = k

@@ -50,6 +50,12 @@ def _nodes() -> list[dict[str, float]]:
     return [dict(n.get("Resources", {})) for n in ray.nodes() if n.get("Alive")]
 
 
+def gpu_workers_reusable(cfg: Config) -> bool:
+    """True when a worker that ran on a GPU may run the next GPU task too: no alive node has more than one GPU (a
+    worker then always gets the same one) and the cluster does not autoscale (no node with more may join)."""
+    return cfg.ray.resource_wait_s == 0 and all(n.get("GPU", 0.0) <= 1 for n in _nodes())
+
+
 def _fits(ask: dict[str, float], node: dict[str, float]) -> bool:
     return all(node.get(k, 0.0) + 1e-9 >= v for k, v in ask.items() if v > 0)
 
