@@ -141,8 +141,8 @@ def test_tiny_pipeline_with_fractional_gpus_finishes_on_cpu(tmp_path):
                  *[a for s in sets for a in ("--set", s)]], timeout=420)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((run_dir / "report.json").read_text())
-    assert {r["model"] for r in report["results"]} == {"teacher0", "ensemble", "student"}
-    assert report["stages"]["eval"]["computed"] == 3
+    assert {r["model"] for r in report["results"]} == {"teacher0", "ensemble", "teachers", "student"}
+    assert report["stages"]["eval"]["computed"] == 3 + 2 * 2  # the models, and each of the 2×2 members alone
 
 
 def test_gpu_workers_are_reused_only_where_a_worker_always_gets_the_same_gpu(ray_session):
