@@ -6,6 +6,7 @@ the Ray benchmark) and prints the report.
 - input_pipeline: synthetic rows and frames of real size, samples/s per core, teacher_input
 - train_step, inference, cost_volume, labeling, student_input, scale: one benchmark each
 - teacher_processes: the single-process and bare-process halves of the Ray benchmark
+- gpu_smoke: ``distillflow bench --gpu-smoke``'s checks that need no Ray (parity, steps, memory, checkpoints)
 - ddp: the config and figures of the data-parallel (Ray Train) benchmark
 
 Every figure is a ratio of quantities measured in the same run, so it holds on a shared, noisy machine.
@@ -17,6 +18,7 @@ from benchmarks.flops import conv2d_flops, count_flops, matmul_flops, op_time_sh
 from benchmarks.harness import (SECTIONS, TARGETS, BenchSettings, attach_targets, bench_settings, check_target,
                                 cpu_name, demo_config, device_info, format_table, interleave, log, median,
                                 paired_ratio, synchronize, synthetic_spec, target_summary, timed)
+from benchmarks.gpu_smoke import run_gpu_smoke, skip_reason, smoke_ok
 from benchmarks.inference import bench_inference, synthetic_pair
 from benchmarks.input_pipeline import (bench_teacher_input, input_rows, samples_per_s_per_core, wait_fraction,
                                        write_input_frames, write_input_shard)

@@ -40,12 +40,13 @@ def teacher_actor(cfg: Config, index: int, out_dir: str, init: str | None):
         to_dict(cfg), index, out_dir, init)
 
 
-def student_actor(cfg: Config, *, workers: int):
-    """The actor that trains the student (``workers`` > 1: a StudentGroup) or fine-tunes it (always one actor)."""
+def student_actor(cfg: Config, *, workers: int, stage=None):
+    """The actor that trains the student (``workers`` > 1: a StudentGroup) or fine-tunes it (always one actor), with
+    the resources of ``stage`` (default the student's; the fine-tuning stages pass ``cfg.finetune``)."""
     if workers > 1:
         return StudentGroup.options(num_cpus=0).remote(to_dict(cfg))
-    return actors.StudentActor.options(num_cpus=cfg.student.num_cpus, num_gpus=cfg.student.num_gpus).remote(
-        to_dict(cfg))
+    stage = stage or cfg.student
+    return actors.StudentActor.options(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus).remote(to_dict(cfg))
 
 
 def on_workers(workers: int) -> str:

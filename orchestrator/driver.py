@@ -23,6 +23,7 @@ import ray
 from orchestrator import actors, ddp
 from orchestrator.members import ensemble_members, teacher_init
 from orchestrator.progress import ProgressBoard
+from orchestrator.resources import check_cluster_resources, gpu_workers_reusable
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
@@ -57,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
     teacher_init(cfg, run, warn=board.warn)  # a missing init checkpoint fails here, before Ray starts
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
     try:
+        check_cluster_resources(cfg, args.command, log=board.warn)  # a stage no node can hold fails here, at once
         if args.command == "run":
             report = run_pipeline(cfg, run, board, allow_partial=args.allow_partial)
             print(run.format_results(report))
@@ -280,13 +282,14 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 
     board.add(desc, total=len(plan), desc=desc, initial=len(plan) - len(todo))
     cfg_dict = to_dict(cfg)
+    task = actors.label_task(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus,
+                             reuse_gpu_workers=gpu_workers_reusable(cfg))  # the ensemble cached per worker and device
     in_flight: dict = {}
     queue = list(todo)
     try:
         while queue or in_flight:
             while queue and len(in_flight) < cfg.labels.max_in_flight:
                 k = queue.pop(0)
-                task = actors.label_shard_task.options(num_cpus=cfg.labels.num_cpus, num_gpus=cfg.labels.num_gpus)
                 out_path = run.child(folder, shards[k]["name"])
                 ref = task.remote(cfg_dict, members, shards[k]["items"], out_path, metadata)
                 in_flight[ref] = k
@@ -309,9 +312,9 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
 # Stage 2: the student actor
 
 def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, method: str, *call_args) -> dict:
-    # stage 2 on student.workers (a Ray Train job when > 1); fine-tuning in one actor
+    # stage 2 on student.workers (a Ray Train job when > 1); fine-tuning in one actor with its own resources
     workers = cfg.student.workers if method == "train" else 1
-    actor = ddp.student_actor(cfg, workers=workers)
+    actor = ddp.student_actor(cfg, workers=workers, stage=cfg.student if method == "train" else cfg.finetune)
     board.add(name, total=total, desc=name + ddp.on_workers(workers))
     try:
         return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]

@@ -10,6 +10,7 @@ import json
 import time
 
 import numpy as np
+import ray
 import torch
 
 from orchestrator.members import ensemble_members
@@ -17,7 +18,7 @@ from orchestrator.progress import ProgressBoard
 from orchestrator.report import figure_name
 from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
-from tasks.config import Config
+from tasks.config import Config, to_dict
 from tasks.errors import DistillFlowError
 
 
@@ -58,55 +59,91 @@ def member_summary(results: list[dict]) -> dict:
     return {"mean": mean, "std": std, "members": len(results)}
 
 
+def _jobs(cfg: Config, spec: str, models: dict[str, list[str]]) -> list[tuple[str, str, list[str]]]:
+    """(cache key, model name, checkpoint paths) of every evaluation ``spec`` needs: each model, and each of the
+    ensemble's members on its own (name ``member``)."""
+    def key(name: str, paths: list[str]) -> str:
+        return f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
+
+    jobs = []
+    for name, paths in models.items():
+        jobs.append((key(name, paths), name, paths))
+        if name == "ensemble" and len(paths) > 1:
+            jobs.extend((key("member", [p]), "member", [p]) for p in paths)
+    return list({k: (k, n, p) for k, n, p in jobs}.values())
+
+
 def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list[dict], dict]:
-    """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}."""
-    from tasks.datasets import open_dataset
-    from tasks.evaluate import evaluate
-    from tasks.train import choose_device
+    """Results rows {dataset, model, mean, sequences} and the stage info {computed, reused}.
+
+    What the cache lacks is computed in one Ray task per benchmark (:func:`evaluate_task`) with the resources of the
+    models it evaluates (:func:`orchestrator.resources.eval_resources`), so a GPU cluster evaluates on a GPU, not on
+    the driver's node; the driver writes the cache and the figure as each task returns.
+    """
+    from orchestrator.resources import eval_resources
 
     t_start = time.perf_counter()
-    torch.set_num_threads(max(1, cfg.ray.num_cpus))
-    device = choose_device(cfg.device)
     cache_path = run.path("eval", "cache.json")
     cache = run.read_json(cache_path) or {}
     models = _models(cfg, run)
-    results, computed, reused = [], 0, 0
-    predictors: dict = {}
+    jobs = {spec: _jobs(cfg, spec, models) for spec in cfg.eval_data}
+    ask = eval_resources(cfg)
+    task = (_evaluate_task_gpu if ask["GPU"] > 0 else evaluate_task).options(num_cpus=ask["CPU"],
+                                                                             num_gpus=ask["GPU"])
+    cfg_dict = to_dict(cfg)
+    refs = {}
     for spec in cfg.eval_data:
-        dataset = None
-
-        def result_of(name: str, paths: list[str]) -> dict:
-            nonlocal dataset, computed, reused
-            key = f"{name}|{ckpt.checkpoint_fingerprint(paths)}|{spec}|{cfg.alpha1}|{cfg.alpha2}"
-            if key in cache:
-                reused += 1
-                return cache[key]
-            dataset = dataset or open_dataset(spec)
-            predictor = predictors.get(name) or _predictor(name, paths, cfg, device)
-            if name in models:
-                predictors[name] = predictor
-            t0 = time.perf_counter()
-            result = evaluate(dataset, predictor, method=name)
-            result["wall_s"] = round(time.perf_counter() - t0, 2)
-            cache[key] = result
+        todo = [job for job in jobs[spec] if job[0] not in cache]
+        if todo or not run.is_file(run.path("vis", figure_name(spec))):
+            refs[spec] = task.remote(cfg_dict, spec, models, todo)
+    results, computed, reused = [], 0, 0
+    for spec in cfg.eval_data:
+        if spec in refs:
+            out = ray.get(refs[spec])
+            cache.update(out["results"])
+            computed += len(out["results"])
             run.write_text(cache_path, json.dumps(cache))
-            computed += 1
-            return result
-
+            run.write_bytes(run.path("vis", figure_name(spec)), out["figure"])
+        reused += len(jobs[spec]) - (len(out["results"]) if spec in refs else 0)
+        of = {(name, tuple(paths)): cache[key] for key, name, paths in jobs[spec]}
         for name, paths in models.items():
-            result = result_of(name, paths)
+            result = of[name, tuple(paths)]
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
                             "sequences": result["sequences"]})
             if name == "ensemble" and len(paths) > 1:
                 # the paper's teachers: every member on its own, mean ± std over the members
-                members = [result_of("member", [p]) for p in paths]
+                members = [of["member", (p,)] for p in paths]
                 results.append({"dataset": spec, "model": "teachers", **member_summary(members)})
-        if dataset is not None or not run.is_file(run.path("vis", figure_name(spec))):
-            dataset = dataset or open_dataset(spec)
-            for name, paths in models.items():
-                predictors.setdefault(name, _predictor(name, paths, cfg, device))
-            run.write_bytes(run.path("vis", figure_name(spec)), figure_png(dataset[0], predictors))
     return results, {"computed": computed, "reused": reused, "wall_s": round(time.perf_counter() - t_start, 2)}
+
+
+def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: list[tuple[str, str, list[str]]]) -> dict:
+    """Run the ``todo`` evaluations (cache key, model name, paths) of ``spec`` on this worker's device and draw the
+    flow figure of every model. Returns {"results": {cache key: result}, "figure": PNG bytes}."""
+    from orchestrator.actors import _set_threads, assigned_device
+    from tasks.config import from_dict
+    from tasks.datasets import open_dataset
+    from tasks.evaluate import evaluate
+    from tasks.train import choose_device
+
+    _set_threads()
+    cfg = from_dict(cfg_dict)
+    device = choose_device(assigned_device(cfg.device))
+    dataset = open_dataset(spec)
+    predictors = {name: _predictor(name, paths, cfg, device) for name, paths in models.items()}
+    results = {}
+    for key, name, paths in todo:
+        predictor = predictors[name] if name in models else _predictor(name, paths, cfg, device)
+        t0 = time.perf_counter()
+        results[key] = evaluate(dataset, predictor, method=name)
+        results[key]["wall_s"] = round(time.perf_counter() - t0, 2)
+    return {"results": results, "figure": figure_png(dataset[0], predictors)}
+
+
+#: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)
+evaluate_task = ray.remote(max_retries=1)(_evaluate)
+#: with GPUs, a fresh worker per task (see orchestrator.actors.label_task)
+_evaluate_task_gpu = ray.remote(max_retries=1, num_gpus=1, max_calls=1)(_evaluate)
 
 
 def figure_png(sample, predictors: dict) -> bytes:
