@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--method", choices=("zero", "dis", "farneback"), help="a classical baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("infer", help="flow of one image pair with a checkpoint")
     p.add_argument("--checkpoint", required=True, metavar="PATH")
@@ -79,10 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tasks.datasets import open_dataset
-    from tasks.evaluate import evaluate, format_table
+    from tasks.datasets import check_dataset
+    from tasks.evaluate import evaluate, format_table, require_labelled
 
-    dataset = open_dataset(args.dataset)
+    # every pair checked from its headers (sizes, limits, GT files) before a frame is decoded or a model loaded
+    dataset = require_labelled(check_dataset(args.dataset))
     if args.method is not None:
         from tasks.baselines import classical_flow
 
@@ -93,7 +95,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
         method = f"checkpoint:{args.checkpoint}"
         predict = FlowPredictor(args.checkpoint, device=args.device)
-    result = evaluate(dataset, predict, method=method, progress=not args.json)
+    show = not (args.json or args.no_progress) and sys.stderr.isatty()
+    result = evaluate(dataset, predict, method=method, progress=show,
+                      warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     if args.json:
         print(json.dumps(result))
     else:
@@ -104,15 +108,26 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_infer(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from tasks.flow_io import read_image, write_flo, write_image, write_kitti_flow
+    from tasks.flow_io import image_size, read_image, write_flo, write_image, write_kitti_flow
     from tasks.flow_vis import save_flow_png
     from tasks.infer import FlowPredictor
+    from tasks.limits import check_frame_size
+    from tasks.preflight import FLOW_OUTPUTS, PICTURE_OUTPUTS, check_outputs
 
+    check_outputs(inputs=[args.img1, args.img2, args.checkpoint],
+                  outputs={"-o": (args.output, tuple(FLOW_OUTPUTS)), "--vis": (args.vis, PICTURE_OUTPUTS),
+                           "--confidence": (args.confidence, PICTURE_OUTPUTS)})
+    (h1, w1), (h2, w2) = image_size(args.img1), image_size(args.img2)  # headers: nothing decoded yet
+    if (h1, w1) != (h2, w2):
+        raise DataError(f"{args.img1} is {w1}×{h1} but {args.img2} is {w2}×{h2}; both frames of a pair must have "
+                        f"the same size")
+    check_frame_size(args.img1, h1, w1)
+    predictor = FlowPredictor(args.checkpoint, device=args.device)
     img1, img2 = read_image(args.img1), read_image(args.img2)
-    if img1.shape != img2.shape:
+    if img1.shape != img2.shape:  # a header that lied about the size
         raise DataError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
                         f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
-    out = FlowPredictor(args.checkpoint, device=args.device).predict(img1, img2)
+    out = predictor.predict(img1, img2)
     if args.output.lower().endswith(".png"):
         write_kitti_flow(args.output, out["flow"])
     else:

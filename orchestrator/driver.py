@@ -26,13 +26,33 @@ from orchestrator.rundir import RunDirectory
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
 from tasks.errors import ConfigError, DataError
+from tasks.preflight import check_inputs, init_teacher_index, preflight  # noqa: F401 (check_inputs: API)
 from tasks.stages import teacher_stage_hash
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
 
 
+def run_root(args: argparse.Namespace, cfg: Config | None = None) -> str:
+    """The run directory of a pipeline command: --run-dir, else runs/<preset>."""
+    preset = cfg.preset if cfg is not None else (args.preset or "demo")
+    return args.run_dir or os.path.join("runs", preset)
+
+
+def existing_run_config(args: argparse.Namespace) -> str | None:
+    """``RUN/config.yaml`` of an existing local run directory, for a stage command given neither --preset nor
+    --config: a stage continues the run it is pointed at, with that run's config (its --set flags still apply)."""
+    if args.command not in ("teachers", "label", "student", "finetune") or args.preset or args.config:
+        return None
+    root = run_root(args)
+    if "://" in root and not root.startswith("file://"):
+        return None
+    path = os.path.join(RunDirectory.resolve_root(root), "config.yaml")
+    return path if os.path.isfile(path) else None
+
+
 def resolve_config(args: argparse.Namespace) -> Config:
-    """Preset ← --config ← --set overrides ← the dedicated flags (--data, --eval, --teachers, --address)."""
+    """Preset ← --config ← --set overrides ← the dedicated flags (--data, --eval, --teachers, --address); a stage
+    command on an existing run directory starts from that run's config.yaml instead of the default preset."""
     overrides = list(args.overrides)
     if args.data:
         overrides.append("train_data=" + json.dumps(args.data))
@@ -44,15 +64,18 @@ def resolve_config(args: argparse.Namespace) -> Config:
         overrides.append(f"ray.address={json.dumps(args.address)}")
     if args.num_cpus is not None:
         overrides.append(f"ray.num_cpus={args.num_cpus}")
-    return load_config(preset=args.preset, file=args.config, overrides=overrides)
+    return load_config(preset=args.preset, file=args.config or existing_run_config(args), overrides=overrides)
 
 
 def main(args: argparse.Namespace) -> int:
     """Entry of ``run`` and of the single-stage commands."""
     cfg = resolve_config(args)
-    check_inputs(cfg, args.command)  # a bad dataset fails here, before the run directory or Ray exist
-    run = RunDirectory.open(args.run_dir or os.path.join("runs", cfg.preset), cfg, force=args.force)
+    root = run_root(args, cfg)
+    # every config value, cross-reference and input header: a user error fails here, before the run directory or
+    # Ray exist
+    preflight(cfg, args.command, run_root=root)
     board = ProgressBoard(enabled=not args.no_progress)
+    run = RunDirectory.open(root, cfg, force=args.force, warn=board.warn)
     teacher_init(cfg, run, warn=board.warn)  # a missing init checkpoint fails here, before Ray starts
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
     try:
@@ -76,20 +99,6 @@ def main(args: argparse.Namespace) -> int:
         if started:
             ray.shutdown()
     return 0
-
-
-def check_inputs(cfg: Config, command: str) -> None:
-    """Open every dataset the command will read and check its pairs from the file headers (frames exist, decode,
-    have one size per pair; GT flow files well-formed), so a user error is reported before anything is written."""
-    from tasks.datasets import check_dataset
-
-    specs = list(cfg.train_data)
-    if command == "run":
-        specs += cfg.eval_data
-    if cfg.finetune.enabled and command in ("run", "finetune"):
-        specs += cfg.finetune.data
-    for spec in dict.fromkeys(specs):
-        check_dataset(spec)
 
 
 def teacher_init(cfg: Config, run: RunDirectory, *, warn=None) -> str | None:
@@ -409,7 +418,7 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
         if bad:
             raise DataError(f"pseudo-label shards still fail their check after relabelling: {'; '.join(bad)}; "
                             f"check the disk, delete {run.path('labels')} and rerun `distillflow run`")
-    init = run.final_checkpoint(run.teacher_dir(_init_teacher(cfg)))
+    init = run.final_checkpoint(run.teacher_dir(init_teacher_index(cfg)))
     shard_paths = [run.path("labels", s["name"]) for s in manifest["shards"]]
     shard_sha256 = [s["sha256"] for s in manifest["shards"]]
     result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, out,
@@ -417,14 +426,6 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
-
-
-def _init_teacher(cfg: Config) -> int:
-    name = cfg.student.init_from
-    if not (name.startswith("teacher") and name[7:].isdigit() and int(name[7:]) < cfg.teacher.count):
-        raise ConfigError(f"student.init_from = {name!r}: expected teacher<i> with i < teacher.count "
-                          f"({cfg.teacher.count}), e.g. teacher0")
-    return int(name[7:])
 
 
 def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:

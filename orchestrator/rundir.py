@@ -18,15 +18,18 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import sys
 import time
 from pathlib import Path
 
 import pyarrow.fs as pafs
+import yaml
 
 from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, dump_yaml
-from tasks.errors import CheckpointError, ConfigError
+from tasks.errors import CheckpointError, ConfigError, DistillFlowError
 from tasks.io_atomic import is_temp_name
 from tasks.storage import RunFS, StorageNotFoundError, split_location
 
@@ -36,14 +39,16 @@ class RunDirectory:
     another config unless ``force``). Locations it hands out are OS paths for a local root and URIs otherwise, so
     they can be passed to actors on other machines as they are."""
 
-    def __init__(self, root: str | os.PathLike | RunFS, cfg: Config, *, force: bool = False):
+    def __init__(self, root: str | os.PathLike | RunFS, cfg: Config, *, force: bool = False, warn=None):
         self.fs = root if isinstance(root, RunFS) else RunFS.open(self.resolve_root(root))
         self.root, self.cfg, self.force = self.fs.location, cfg, force
+        self.warn = warn or (lambda message: print(f"warning: {message}", file=sys.stderr))
 
     @classmethod
-    def open(cls, root: str | os.PathLike, cfg: Config, *, force: bool = False) -> "RunDirectory":
-        """Create or reopen ``root``; a directory made with another config is refused unless ``force``."""
-        run = cls(root, cfg, force=force)
+    def open(cls, root: str | os.PathLike, cfg: Config, *, force: bool = False, warn=None) -> "RunDirectory":
+        """Create or reopen ``root``; a directory made with another config is refused unless ``force`` or unless
+        it holds no work yet (no checkpoint, shard or result: its first command failed before a step)."""
+        run = cls(root, cfg, force=force, warn=warn)
         if run.fs.is_local:
             path = Path(run.fs.local_path())
             if path.exists() and not path.is_dir():
@@ -70,7 +75,11 @@ class RunDirectory:
         new_hash = config_hash(self.cfg)
         if self.fs.is_file("config.hash"):
             old_hash = self.fs.read_text("config.hash").strip()
-            if old_hash != new_hash and not self.force:
+            self._check_config_yaml(old_hash)
+            if old_hash != new_hash and not self.force and not self.holds_work():
+                self.warn(f"run directory {self.root} was made with another config (hash {old_hash}) but holds no "
+                          f"checkpoint, shard or result yet; it now takes this config ({new_hash})")
+            elif old_hash != new_hash and not self.force:
                 raise ConfigError(
                     f"run directory {self.root} was made with another config (hash {old_hash}, this one is "
                     f"{new_hash}; see {self.path('config.yaml')}). Use the same preset/config/overrides to "
@@ -78,6 +87,35 @@ class RunDirectory:
                     f"changed are retrained; their old folders are kept as *.stale-<time>)")
         self.fs.write_text_atomic("config.yaml", dump_yaml(self.cfg))
         self.fs.write_text_atomic("config.hash", new_hash + "\n")
+
+    def _check_config_yaml(self, recorded_hash: str) -> None:
+        """Warn when RUN/config.yaml no longer hashes to RUN/config.hash (edited by hand, or damaged): the run goes
+        on with the command's config, and that file is rewritten from it."""
+        from tasks.config import from_dict
+
+        location = self.path("config.yaml")
+        try:
+            data = yaml.safe_load(self.fs.read_text("config.yaml"))
+            found = config_hash(from_dict(data))
+        except (StorageNotFoundError, OSError, ValueError, yaml.YAMLError, DistillFlowError, TypeError) as err:
+            found = f"unreadable ({str(err).splitlines()[0][:120] if str(err) else type(err).__name__})"
+        if found != recorded_hash:
+            self.warn(f"{location} does not match {self.path('config.hash')} (config {found}, recorded "
+                      f"{recorded_hash}): it was edited by hand or damaged. Edits there change nothing; give "
+                      f"settings with --set or --config. It is rewritten from this command's config")
+
+    #: file names whose presence means a run directory holds work (a trained step, a shard, a result)
+    WORK_FILES = re.compile(r"ckpt-\d+\.pt|.*\.parquet|manifest\.json|cache\.json|report\.json")
+
+    def holds_work(self) -> bool:
+        """True when any checkpoint, shard, label manifest or result exists under the run directory (the config
+        files, a stage's state.json without a checkpoint and the pinned teacher init.pt do not count)."""
+        if self.fs.is_local:
+            names = (p.name for p in Path(self.fs.local_path()).rglob("*") if p.is_file())
+        else:
+            infos = self.fs.filesystem.get_file_info(pafs.FileSelector(self.fs.base, recursive=True))
+            names = (i.path.rsplit("/", 1)[-1] for i in infos if i.type == pafs.FileType.File)
+        return any(self.WORK_FILES.fullmatch(name) for name in names)
 
     # -- paths ----------------------------------------------------------------------------------------------
     def path(self, *parts: str) -> str:

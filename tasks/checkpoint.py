@@ -35,6 +35,8 @@ from tasks.errors import CheckpointError
 from tasks.storage import RunFS, StorageNotFoundError, locate
 
 FORMAT = "distillflow-ckpt-1"
+#: the first bytes of every torch.save archive (a zip file)
+ZIP_MAGIC = b"PK\x03\x04"
 SIDECAR_SUFFIX = ".sha256"
 DEFAULT_KEEP = 5
 _NAME_RE = re.compile(r"^ckpt-(\d+)\.pt$")
@@ -252,8 +254,13 @@ def _read_verified(fs: RunFS, location: str) -> bytes:
     try:
         data = fs.read_bytes(location)
     except StorageNotFoundError as err:
-        raise CheckpointError(f"checkpoint {location} does not exist; list the folder's checkpoints with "
-                              f"list_checkpoints() or give another path") from err
+        if "is a directory" in str(err):
+            newest = list_checkpoints(fs.sub_at(fs.resolve(location)))
+            hint = f", e.g. its newest {newest[-1][1]}" if newest else " (it holds none)"
+            raise CheckpointError(f"checkpoint {location} is a folder, not a checkpoint file: give the path of a "
+                                  f"ckpt-*.pt file inside it{hint}") from err
+        raise CheckpointError(f"checkpoint {location} does not exist; give the path of a ckpt-*.pt file (a run "
+                              f"keeps them in RUN/teachers/t<i>/, RUN/student/ and RUN/finetune/)") from err
     expected = _read_sidecar(fs, location)
     actual = hashlib.sha256(data).hexdigest()
     if actual != expected:
@@ -295,17 +302,23 @@ def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | 
     """Check the sha256, then ``torch.load(weights_only=True)``; the returned dict also carries ``"path"``."""
     fs, location = locate(path, fs)
     data = _read_verified(fs, location)
+    if data[:4] != ZIP_MAGIC:
+        raise CheckpointError(f"checkpoint {location} is not a PyTorch checkpoint archive (it starts with "
+                              f"{data[:8]!r}, a torch.save archive with b'PK\\x03\\x04'): the file is damaged or "
+                              f"not a checkpoint; give a ckpt-*.pt written by distillflow") from None
     try:
         state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         culprit = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
-        detail = f"found {culprit.group(1)}" if culprit else str(err).strip()[:200]
-        raise CheckpointError(f"checkpoint {location} refused: contains objects other than tensors and plain "
-                              f"containers, which weights-only loading does not allow (not loaded, nothing "
-                              f"executed). Only use checkpoints written by distillflow. [{detail}]") from err
+        if culprit is None:
+            raise CheckpointError(f"checkpoint {location} cannot be read: its archive is damaged "
+                                  f"({_torch_detail(err)}); give a ckpt-*.pt written by distillflow") from err
+        raise CheckpointError(f"checkpoint {location} refused: it holds {culprit.group(1)}, an object other than "
+                              f"tensors and plain containers, which this project never loads (not loaded, nothing "
+                              f"executed). Only use checkpoints written by distillflow") from err
     except Exception as err:  # torch raises RuntimeError/EOFError/ValueError/... for a damaged archive
         raise CheckpointError(f"checkpoint {location} cannot be read by torch.load ({type(err).__name__}: "
-                              f"{str(err)[:200]}); delete it to fall back to an older checkpoint") from err
+                              f"{_torch_detail(err)}); delete it to fall back to an older checkpoint") from err
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{location} is not a distillflow checkpoint (format {found!r}, expected "
@@ -315,6 +328,15 @@ def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | 
         raise CheckpointError(f"checkpoint {location} lacks {missing}; it was not written by save_checkpoint")
     state["path"] = location
     return state
+
+
+def _torch_detail(err: BaseException) -> str:
+    """The first lines of a torch.load error without PyTorch's advice to switch weights-only loading off (this
+    project never does: that would let a checkpoint run code)."""
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    kept = [ln for ln in lines if "weights_only" not in ln and "trust" not in ln.lower()
+            and "safe_globals" not in ln and "documentation" not in ln.lower()]
+    return (" ".join(kept) or type(err).__name__)[:200]
 
 
 def latest_valid_checkpoint(fs_or_dir: DirLike, *, warn: Callable[[str], None] | None = None,
@@ -366,6 +388,13 @@ def load_model_weights(path: str | os.PathLike, *, map_location="cpu",
                        fs: RunFS | None = None) -> tuple[dict, dict]:
     """``(model state_dict, extra)`` of a verified checkpoint, for inference and as a student's starting point."""
     state = load_checkpoint(path, map_location=map_location, fs=fs)
+    weights = state["model"] if isinstance(state["model"], dict) else {}
+    bad = [k for k, v in weights.items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"checkpoint {state['path']} holds non-finite (NaN/Inf) weights in {len(bad)} "
+                              f"tensor(s), e.g. {bad[0]}: a model from it predicts NaN. Use an earlier checkpoint "
+                              f"of that run (training keeps the last finite weights in its newest checkpoints)")
     extra = dict(state["extra"] or {})
     extra.setdefault("step", state["step"])
     return state["model"], extra

@@ -7,6 +7,7 @@ import dataclasses
 import re
 import hashlib
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,8 @@ from tasks.errors import ConfigError
 PHOTOMETRIC = ("census", "ssim", "brightness")
 SCHEDULES = ("constant", "disrupted")
 DEVICES = ("auto", "cpu", "cuda")
+#: the networks of models.ARCHS (kept here so a config is checked without importing torch)
+ARCHS = ("irr_pwc", "pwc", "flownets", "flownetc")
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
@@ -297,6 +300,9 @@ def validate(cfg: Config) -> Config:
     _check(0 <= cfg.alpha1 < 1, "alpha1", cfg.alpha1, "0 <= alpha1 < 1 (paper: 0.01)")
     _check(cfg.alpha2 >= 0, "alpha2", cfg.alpha2, "alpha2 >= 0 (paper: 0.5)")
     _check(len(cfg.train_data) > 0, "train_data", cfg.train_data, "at least one dataset SPEC")
+    _check(cfg.model.arch in ARCHS, "model.arch", cfg.model.arch, f"one of {', '.join(ARCHS)}")
+    _check(0 < cfg.model.width <= 16 and math.isfinite(cfg.model.width), "model.width", cfg.model.width,
+           "a channel multiplier in (0, 16], e.g. 0.25, 0.5 or 1.0")
     for name in ("teacher", "student", "finetune"):
         stage: StageConfig = getattr(cfg, name)
         _check(stage.steps >= 1, f"{name}.steps", stage.steps, "at least 1")
@@ -370,10 +376,17 @@ def load_config(*, preset: str | None = None, file: str | Path | None = None,
     file_data: dict = {}
     if file is not None:
         path = Path(file)
+        if path.is_dir():
+            raise ConfigError(f"config file {path} is a folder, not a file; pass a YAML file to --config")
         if not path.is_file():
             raise ConfigError(f"config file {path} does not exist; pass an existing YAML file to --config")
         try:
             file_data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file {path} is not a text file (not UTF-8): --config takes a YAML file such "
+                              f"as a run's config.yaml") from None
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
         if not isinstance(file_data, dict):

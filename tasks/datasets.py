@@ -17,6 +17,7 @@ import numpy as np
 from tasks.errors import DataError
 from tasks.flow_io import flow_file_size, image_size, read_flo, read_image, read_kitti_flow, read_mask, read_pfm
 from tasks.io_atomic import is_temp_name
+from tasks.limits import check_frame_size
 from tasks.metrics import known_flow
 from tasks.sample import FlowDataset, FlowSample
 
@@ -185,11 +186,14 @@ def load_pair(entry: PairEntry, source: str) -> FlowSample:
 class PairDataset(FlowDataset):
     """A dataset of :class:`PairEntry` items, decoded lazily one at a time."""
 
-    def __init__(self, name: str, source: str, entries: list[PairEntry], *, labelled: bool) -> None:
+    def __init__(self, name: str, source: str, entries: list[PairEntry], *, labelled: bool,
+                 missing_gt: list[str] | None = None) -> None:
         self.name = name
         self.source = source
         self.entries = list(entries)
         self.labelled = labelled
+        #: ground-truth folders of the official layout that are absent (evaluation warns that columns are missing)
+        self.missing_gt = list(missing_gt or [])
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -372,7 +376,10 @@ def _sintel(spec: DatasetSpec, name: str) -> PairDataset:
             inv = _sintel_mask(inv_dir, scene.name, flo)
             sid = f"sintel/{pass_}/{scene.name}/{frames[num].stem}"
             entries.append(PairEntry(sid, frames[num], frames[num + 1], flow=flo, occ=occ, invalid=inv))
-    return _nonempty(name, "sintel", root, entries, "flow/<scene>/*.flo files", labelled=True)
+    dataset = _nonempty(name, "sintel", root, entries, "flow/<scene>/*.flo files", labelled=True)
+    if not occ_dir.is_dir():
+        dataset.missing_gt.append(f"{occ_dir} does not exist, so epe_noc, epe_occ and occ_f1 are not computed")
+    return dataset
 
 
 def _sintel_mask(folder: Path, scene: str, flo: Path) -> Path | None:
@@ -412,7 +419,10 @@ def _kitti(spec: DatasetSpec, name: str, kind: str) -> PairDataset:
             raise DataError(f"ground truth {gt} has no frames: expected {img1} and {img2}")
         noc = noc_dir / gt.name if gt_dir == occ_dir and (noc_dir / gt.name).is_file() else None
         entries.append(PairEntry(f"{kind}/{stem}_10", img1, img2, flow=gt, flow_noc=noc))
-    return _nonempty(name, kind, root, entries, "<id>_10.png flow files", labelled=True)
+    dataset = _nonempty(name, kind, root, entries, "<id>_10.png flow files", labelled=True)
+    if gt_dir == occ_dir and not noc_dir.is_dir():
+        dataset.missing_gt.append(f"{noc_dir} does not exist, so epe_noc, epe_occ and occ_f1 are not computed")
+    return dataset
 
 
 def _kitti_raw(spec: DatasetSpec, name: str) -> PairDataset:
@@ -531,6 +541,7 @@ class VideoDataset(FlowDataset):
         self._pos = 0
         self._cache: tuple[int, np.ndarray] | None = None
         limit = None if max_frames is None else (max_frames - 1) * step + 1
+        self._check_frame_size()
         total = self._count(limit)
         self.num_frames = (total + step - 1) // step  # frames 0, step, 2·step, ... that exist
         if self.num_frames < 2:
@@ -542,6 +553,16 @@ class VideoDataset(FlowDataset):
         if not cap.isOpened():
             raise DataError(f"cannot open video {self.path}: unreadable or unsupported codec (convert it to .mp4/.avi)")
         return cap
+
+    def _check_frame_size(self) -> None:
+        """The frame size from the container's header, checked against the limits before any frame is decoded."""
+        cap = self._open()
+        try:
+            width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        finally:
+            cap.release()
+        if width > 0 and height > 0:  # 0 when the container does not say: the decoded frames are checked instead
+            check_frame_size(f"video {self.path} (frames of)", height, width)
 
     def _count(self, limit: int | None) -> int:
         """Number of decodable frames (up to ``limit``), by grabbing through the file once."""
@@ -570,6 +591,7 @@ class VideoDataset(FlowDataset):
         if not ok:
             raise DataError(f"cannot decode frame {index} of video {self.path} (the file is damaged)")
         self._pos += 1
+        check_frame_size(f"frame {index} of video {self.path}", *bgr.shape[:2])
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
         self._cache = (index, rgb)
         return rgb
@@ -676,7 +698,11 @@ def check_dataset(spec: str) -> FlowDataset:
     if len(dataset) == 0:
         raise DataError(f"dataset {spec!r} has no image pairs: check the path and its layout")
     if not isinstance(dataset, PairDataset):
-        return dataset  # generated (synthetic), bundled (motorcycle) or a video, whose frames share one size
+        # generated (synthetic: its size option), bundled (motorcycle) or a video (checked from its header when
+        # opened), whose frames share one size
+        if getattr(dataset, "size", None) is not None:
+            check_frame_size(f"dataset SPEC {spec!r} (frames of)", *dataset.size)
+        return dataset
     sizes: dict[Path, tuple[int, int]] = {}
 
     def size_of(path: Path, read=image_size) -> tuple[int, int]:
@@ -686,6 +712,7 @@ def check_dataset(spec: str) -> FlowDataset:
 
     for e in dataset.entries:
         size = size_of(e.img1)
+        check_frame_size(e.img1, *size)
         _check_size(size, size_of(e.img2), e.img2, e.img1)
         for path in (e.flow, e.flow_noc):
             if path is not None:

@@ -55,37 +55,105 @@ def sequence_metrics(sample: FlowSample, flow: np.ndarray, occ: np.ndarray | Non
     return row
 
 
-def evaluate(
-    dataset: FlowDataset,
-    predict: Callable[[FlowSample], Any],
-    *,
-    method: str,
-    progress: bool = False,
-) -> dict[str, Any]:
-    """Run ``predict(sample)`` (flow H×W×2, or {"flow", "occ"}) on every sample; per-sequence rows and their mean."""
+def require_labelled(dataset: FlowDataset) -> FlowDataset:
+    """The dataset itself when it has ground truth, else DataError (evaluation needs it)."""
     name = getattr(dataset, "name", "") or type(dataset).__name__
     if not getattr(dataset, "labelled", False):
         raise DataError(
             f"dataset {name!r} has no ground truth: evaluation needs a labelled dataset "
             "(e.g. middlebury:ROOT, sintel:ROOT, kitti2012:ROOT, motorcycle-stereo; not frames/video/raw=1)"
         )
+    return dataset
+
+
+def _left_out_reason(column: str, row: dict, has_occ: bool, predicted_occ: bool) -> str:
+    """Why a sequence has no value in ``column``."""
+    if row.get("d1_all") is not None and column in ("epe_noc", "epe_occ", "fl_all"):
+        return "not defined for a disparity ground truth"
+    if column in ("epe_all", "fl_all", "d1_all"):
+        return "no valid ground-truth pixel (all unknown, NaN/Inf or masked invalid)"
+    if column == "occ_f1" and not predicted_occ:
+        return "the method predicts no occlusion"
+    if not has_occ:
+        return "no occlusion ground truth for it (flow_noc/ or occlusions/ file missing)"
+    return "no valid pixel" if column == "occ_f1" else "no pixel of that kind (e.g. nothing occluded)"
+
+
+#: reasons that are the method's or the data's nature, not a damaged or incomplete input (not warned about)
+_EXPECTED = ("the method predicts no occlusion", "no pixel of that kind (e.g. nothing occluded)",
+             "not defined for a disparity ground truth")
+
+
+def coverage(rows: list[dict], has_occ: list[bool], predicted_occ: list[bool]) -> tuple[dict, dict]:
+    """``(mean_over, left_out)``: per column, how many sequences its mean is over, and {reason: [sequence ids]}
+    of the ones left out (a None value)."""
+    mean_over, left_out = {}, {}
+    for c in (c for c in (*COLUMNS, "d1_all") if any(c in r for r in rows)):
+        mean_over[c] = sum(r.get(c) is not None for r in rows)
+        reasons: dict[str, list[str]] = {}
+        for r, occ, pred in zip(rows, has_occ, predicted_occ):
+            if r.get(c) is None:
+                reasons.setdefault(_left_out_reason(c, r, occ, pred), []).append(str(r["name"]))
+        if reasons:
+            left_out[c] = reasons
+    return mean_over, left_out
+
+
+def coverage_warning(name: str, rows: list[dict], mean_over: dict, left_out: dict,
+                     missing_gt: list[str]) -> str | None:
+    """One warning for what the means leave out: sequences without any valid GT pixel, columns whose mean covers
+    only some sequences, and ground-truth folders the dataset lacks; None when nothing worth saying."""
+    total = len(rows)
+    parts = []
+    for c, reasons in left_out.items():
+        for reason, ids in reasons.items():
+            if reason in _EXPECTED or (mean_over[c] == 0 and "occlusion ground truth" in reason):
+                continue  # a column absent for every sequence is shown as '-' over 0, not as a partial mean
+            shown = ", ".join(ids[:3]) + (f" and {len(ids) - 3} more" if len(ids) > 3 else "")
+            parts.append(f"{c}: {len(ids)} of {total} sequences left out, {reason}: {shown}")
+    parts += missing_gt
+    if not parts:
+        return None
+    return (f"evaluation on {name}: the means leave sequences out; " + "; ".join(parts) +
+            ". The 'over' row of the table says how many sequences each mean covers")
+
+
+def evaluate(
+    dataset: FlowDataset,
+    predict: Callable[[FlowSample], Any],
+    *,
+    method: str,
+    progress: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run ``predict(sample)`` (flow H×W×2, or {"flow", "occ"}) on every sample; per-sequence rows, their mean,
+    how many sequences each mean covers (``mean_over``) and why the others were left out (``left_out``), which
+    ``warn`` reports once."""
+    name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
     indices = range(len(dataset))
     if progress:
         from tqdm import tqdm
 
         indices = tqdm(indices, desc=f"eval {method}", unit="pair")
-    rows = []
+    rows, has_occ, predicted_occ = [], [], []
     for i in indices:
         sample = dataset[i]
         flow, occ = _split_prediction(predict(sample), sample)
         rows.append(sequence_metrics(sample, flow, occ))
+        has_occ.append(sample.occ is not None)
+        predicted_occ.append(occ is not None)
     if not rows:
         raise DataError(f"dataset {name!r} is empty: nothing to evaluate")
     if any("d1_all" in r for r in rows):
         for r in rows:
             r.setdefault("d1_all", None)
     mean = mean_metrics(rows)
-    return {"dataset": name, "method": method, "sequences": rows, "mean": mean}
+    mean_over, left_out = coverage(rows, has_occ, predicted_occ)
+    message = coverage_warning(name, rows, mean_over, left_out, list(getattr(dataset, "missing_gt", [])))
+    if message and warn is not None:
+        warn(message)
+    return {"dataset": name, "method": method, "sequences": rows, "mean": mean, "mean_over": mean_over,
+            "left_out": left_out}
 
 
 def evaluate_method(spec: str, method: str, *, progress: bool = False) -> dict[str, Any]:
@@ -115,11 +183,14 @@ def format_table(result: Mapping[str, Any]) -> str:
     header = ["sequence", *columns]
     body = [[str(r["name"]), *(_cell(r.get(c)) for c in columns)] for r in result["sequences"]]
     mean = ["mean", *(_cell(result["mean"].get(c)) for c in columns)]
-    widths = [max(len(row[i]) for row in [header, *body, mean]) for i in range(len(header))]
+    total = len(result["sequences"])
+    over = result.get("mean_over") or {c: sum(r.get(c) is not None for r in result["sequences"]) for c in columns}
+    over_row = ["over", *(f"{over.get(c, 0)}/{total}" for c in columns)]
+    widths = [max(len(row[i]) for row in [header, *body, mean, over_row]) for i in range(len(header))]
 
     def line(cells: list[str]) -> str:
         return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
     rule = "-" * len(line(header))
     title = f"{result.get('method', '?')} on {result.get('dataset', '?')}"
-    return "\n".join([title, line(header), rule, *map(line, body), rule, line(mean)])
+    return "\n".join([title, line(header), rule, *map(line, body), rule, line(mean), line(over_row)])

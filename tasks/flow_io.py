@@ -11,6 +11,7 @@ import numpy as np
 
 from tasks.errors import DataError
 from tasks.io_atomic import atomic_write_bytes
+from tasks.limits import check_frame_size
 
 #: first four bytes of a Middlebury .flo file, as a little-endian float32
 FLO_MAGIC = 202021.25
@@ -21,11 +22,21 @@ KITTI_OFFSET = 2.0**15
 KITTI_SCALE = 64.0
 
 
-def _read_bytes(path: str | os.PathLike, what: str) -> bytes:
-    """All bytes of ``path``; a missing or unreadable file is a DataError naming it."""
-    path = Path(path)
+def _require_file(path: Path, what: str) -> None:
+    """DataError naming ``path`` when it is missing, a folder, or empty (0 bytes)."""
+    if path.is_dir():
+        raise DataError(f"{what} file {path} is a folder, not a file: give the path of the file itself")
     if not path.is_file():
         raise DataError(f"{what} file {path} does not exist (check the path or the dataset layout)")
+    if path.stat().st_size == 0:
+        raise DataError(f"{what} file {path} is empty (0 bytes): the copy or download did not complete; "
+                        f"copy it again")
+
+
+def _read_bytes(path: str | os.PathLike, what: str) -> bytes:
+    """All bytes of ``path``; a missing, empty or unreadable file is a DataError naming it."""
+    path = Path(path)
+    _require_file(path, what)
     try:
         return path.read_bytes()
     except OSError as exc:
@@ -56,6 +67,7 @@ def _flo_shape(path: str | os.PathLike, header: bytes, length: int) -> tuple[int
     width, height = struct.unpack("<ii", header[4:12])
     if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
         raise DataError(f"{path}: .flo header announces {width}×{height} pixels, not a sane size (corrupt file)")
+    check_frame_size(path, height, width, minimum=False)
     expected = 12 + 8 * width * height
     if length != expected:
         state = "truncated" if length < expected else "oversized"
@@ -85,9 +97,18 @@ def write_flo(path: str | os.PathLike, flow: np.ndarray) -> None:
 
 
 def _decode_png(path: str | os.PathLike, what: str) -> np.ndarray:
-    """Decode an image file with cv2.IMREAD_UNCHANGED (BGR order); DataError when missing or undecodable."""
+    """Decode an image file with cv2.IMREAD_UNCHANGED (BGR order); DataError when missing, undecodable, or when
+    its header announces more pixels than :func:`tasks.limits.max_pixels` (checked before decoding)."""
     data = _read_bytes(path, what)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    size = _header_size(data)
+    if size is not None:
+        check_frame_size(path, *size, minimum=False)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        img = None
+    if img is not None:
+        check_frame_size(path, *img.shape[:2], minimum=False)  # formats whose header is not parsed here
     if img is None:
         raise DataError(f"cannot decode {what} file {path}: not a readable image (corrupt or unsupported format)")
     return img
@@ -161,6 +182,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         raise DataError(f"{path}: malformed PFM header {b' '.join(fields)!r} (expected 'PF|Pf W H scale')") from exc
     if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or scale == 0:
         raise DataError(f"{path}: PFM header announces {width}×{height}, scale {scale}: not sane (corrupt file)")
+    check_frame_size(path, height, width, minimum=False)
     channels = 3 if fields[0] == b"PF" else 1
     expected = 4 * width * height * channels
     if len(data) - pos != expected:
@@ -273,10 +295,9 @@ _JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 
 def _head(path: str | os.PathLike, what: str, n: int) -> bytes:
-    """The first ``n`` bytes of a file; DataError when it is missing or unreadable."""
+    """The first ``n`` bytes of a file; DataError when it is missing, empty or unreadable."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{what} file {path} does not exist (check the path or the dataset layout)")
+    _require_file(path, what)
     try:
         with open(path, "rb") as fh:
             return fh.read(n)
@@ -330,12 +351,25 @@ def _pnm_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(H, W) of an image from its header (PNG, JPEG, PGM/PPM; other formats are decoded), without reading the
-    pixels; DataError naming the file when it is missing or not an image."""
-    data = _head(path, "image", 1 << 16)
+def _bmp_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) from a BMP's info header, or None when ``data`` is not a BMP."""
+    if len(data) < 26 or data[:2] != b"BM":
+        return None
+    width, height = struct.unpack("<ii", data[18:26])
+    return abs(height), width  # a negative height marks a top-down bitmap
+
+
+def _header_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) announced by the header of a PNG, JPEG, PGM/PPM or BMP file; None for other formats."""
     png = _png_header(data)
-    size = png[:2] if png else _jpeg_size(data) or _pnm_size(data)
+    return png[:2] if png else _jpeg_size(data) or _pnm_size(data) or _bmp_size(data)
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of an image from its header (PNG, JPEG, PGM/PPM, BMP; other formats are decoded), without reading
+    the pixels; DataError naming the file when it is missing or not an image."""
+    data = _head(path, "image", 1 << 16)
+    size = _header_size(data)
     if size is None or min(size) <= 0:
         size = read_image(path).shape[:2]  # BMP, TIFF, or an unusual header: decode it (DataError if it is not)
     return int(size[0]), int(size[1])

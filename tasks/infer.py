@@ -27,7 +27,11 @@ def load_flow_model(path: str | Path, *, device: torch.device) -> tuple[torch.nn
     if arch is None or width is None:
         raise CheckpointError(f"checkpoint {path} does not say which network it holds (no 'arch'/'width' in its "
                               f"metadata); it was not written by distillflow")
-    model = build_model(arch, width=float(width))
+    try:
+        model = build_model(str(arch), width=float(width))
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {path} names a network this package cannot build (arch {arch!r}, width "
+                              f"{width!r}: {exc}); it was written by another version or program, or edited") from None
     try:
         model.load_state_dict(state_dict)
     except RuntimeError as exc:

@@ -81,6 +81,8 @@ def inputs(tmp_path_factory):
     ns.kitti_flow = _png(ns.kitti / "training" / "flow_occ" / "000000_10.png", seed=3)  # 8-bit, not 16-bit flow
     ns.other_run = d / "other-run"
     RunDirectory.open(ns.other_run, load_config(preset="tiny"))
+    (ns.other_run / "teachers" / "t0").mkdir(parents=True)
+    (ns.other_run / "teachers" / "t0" / "ckpt-00000005.pt").write_bytes(b"work")  # it holds work: it binds
     ns.other_before = _snapshot(ns.other_run)
     ns.new_runs = {name: d / f"run-{name}" for name in ("frames-sizes", "frames-garbage", "empty", "kind", "type",
                                                          "range")}
