@@ -30,6 +30,8 @@ from orchestrator.driver import (collect_teachers, launch_teachers, resolve_conf
                                  stage_student, stage_teachers)
 from orchestrator.progress import ProgressBoard
 from orchestrator.rundir import RunDirectory
+from tasks.config import Config
+from tasks.preflight import preflight
 from tasks.storage import RunFS
 
 COLUMNS = ("epe_all", "epe_noc", "epe_occ")
@@ -64,16 +66,19 @@ def run_ablation(args: argparse.Namespace) -> dict:
     evaluated.
     """
     root = RunFS.open(RunDirectory.resolve_root(args.run_dir or "runs/ablation"))
-    board = ProgressBoard(enabled=not args.no_progress)
+    board = ProgressBoard(enabled=not args.no_progress and ProgressBoard.interactive())
     base_cfg = _row_config(args, [])
+    configs: dict[str, Config] = {}
+    for folder, overrides, _, _ in ROWS.values():
+        if folder not in configs:
+            configs[folder] = _row_config(args, overrides)
+            preflight(configs[folder], "run", run_root=root.join(folder))  # before any folder or Ray exists
     started = actors.init_ray(address=base_cfg.ray.address, num_cpus=base_cfg.ray.num_cpus,
                               num_gpus=base_cfg.ray.num_gpus)
     table = []
     runs: dict[str, tuple] = {}
-    for folder, overrides, _, _ in ROWS.values():
-        if folder not in runs:
-            cfg = _row_config(args, overrides)
-            runs[folder] = (cfg, RunDirectory.open(root.join(folder), cfg, force=args.force))
+    for folder, cfg in configs.items():
+        runs[folder] = (cfg, RunDirectory.open(root.join(folder), cfg, force=args.force, warn=board.warn))
     try:
         collect_teachers(board, [(f"{folder}/", launch_teachers(cfg, run, board, label=f"{folder}/"))
                                  for folder, (cfg, run) in runs.items() if folder != "one-teacher"])

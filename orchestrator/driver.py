@@ -74,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
     # every config value, cross-reference and input header: a user error fails here, before the run directory or
     # Ray exist
     preflight(cfg, args.command, run_root=root)
-    board = ProgressBoard(enabled=not args.no_progress)
+    board = ProgressBoard(enabled=not args.no_progress and ProgressBoard.interactive())
     run = RunDirectory.open(root, cfg, force=args.force, warn=board.warn)
     teacher_init(cfg, run, warn=board.warn)  # a missing init checkpoint fails here, before Ray starts
     started = actors.init_ray(address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus)
@@ -175,7 +175,7 @@ def _stage_status(out_dir: str, expected_hash: str, *, warn=None) -> str:
     """
     from tasks.train import read_state
 
-    state = read_state(out_dir)
+    state = read_state(out_dir, warn=warn)
     if state and state.get("finished") and state.get("config_hash") == expected_hash:
         found = ckpt.latest_valid_checkpoint(out_dir, warn=warn)
         if found is not None and found[0] >= int(state.get("steps", 0)):

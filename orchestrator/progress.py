@@ -21,7 +21,14 @@ class ProgressBoard:
         self.totals: dict[str, int] = {}
         self._last_log: dict[str, float] = {}
         self._reported: set[str] = set()
+        self._logged: dict[str, int] = {}
         self.log_every_s = log_every_s
+
+    @staticmethod
+    def interactive() -> bool:
+        """True when stderr is a terminal: bars redraw with \\r and cursor moves, which only a terminal shows; a
+        redirected stderr gets plain log lines instead."""
+        return sys.stderr.isatty()
 
     def add(self, name: str, *, total: int, desc: str, initial: int = 0) -> None:
         """Open a bar (or a log stream) for ``name``."""
@@ -48,8 +55,10 @@ class ProgressBoard:
             bar.refresh()
             return
         now = time.monotonic()
+        if self._logged.get(name) == step:
+            return  # each step is logged once, however often the same report is polled
         if now - self._last_log.get(name, 0.0) >= self.log_every_s or step >= self.totals.get(name, step):
-            self._last_log[name] = now
+            self._last_log[name], self._logged[name] = now, step
             eta_text = f", ETA {eta:.0f} s" if _finite(eta) else ""
             loss_text = f", loss {loss:.4f}" if _finite(loss) else ""
             print(f"[{name}] step {step}/{self.totals.get(name, '?')}{loss_text}{eta_text}",

@@ -136,11 +136,19 @@ class RunDirectory:
         return self.fs.is_file(location)
 
     def read_json(self, location: str | os.PathLike) -> dict | None:
-        """A JSON file of the run directory, or None when it is absent or damaged."""
+        """A JSON file of the run directory, or None when it is absent or damaged (a damaged one is warned about,
+        naming it: what it recorded is then recomputed or revalidated)."""
         try:
-            return json.loads(self.fs.read_text(location))
-        except (StorageNotFoundError, OSError, ValueError):
+            data = json.loads(self.fs.read_text(location))
+        except StorageNotFoundError:
             return None
+        except (OSError, ValueError) as err:
+            data = err
+        if isinstance(data, dict):
+            return data
+        self.warn(f"{self.fs.resolve(location)} is damaged ({str(data)[:80] or type(data).__name__}); what it "
+                  f"recorded is recomputed (existing shards and checkpoints are revalidated, not trusted)")
+        return None
 
     def write_text(self, location: str | os.PathLike, text: str) -> None:
         self.fs.write_text_atomic(location, text)

@@ -29,6 +29,7 @@ from collections import OrderedDict
 from typing import Callable, Iterable, Union
 
 import numpy as np
+import pyarrow.fs as pafs
 import torch
 
 from tasks.errors import CheckpointError
@@ -251,14 +252,14 @@ def _read_sidecar(fs: RunFS, location: str) -> str:
 
 def _read_verified(fs: RunFS, location: str) -> bytes:
     """The bytes of a checkpoint whose sha256 matches its sidecar, else CheckpointError naming the file."""
+    if fs._info(location).type == pafs.FileType.Directory:
+        newest = list_checkpoints(fs.sub_at(fs.resolve(location)))
+        hint = f", e.g. its newest {newest[-1][1]}" if newest else " (it holds none)"
+        raise CheckpointError(f"checkpoint {location} is a folder, not a checkpoint file: give the path of a "
+                              f"ckpt-*.pt file inside it{hint}")
     try:
         data = fs.read_bytes(location)
     except StorageNotFoundError as err:
-        if "is a directory" in str(err):
-            newest = list_checkpoints(fs.sub_at(fs.resolve(location)))
-            hint = f", e.g. its newest {newest[-1][1]}" if newest else " (it holds none)"
-            raise CheckpointError(f"checkpoint {location} is a folder, not a checkpoint file: give the path of a "
-                                  f"ckpt-*.pt file inside it{hint}") from err
         raise CheckpointError(f"checkpoint {location} does not exist; give the path of a ckpt-*.pt file (a run "
                               f"keeps them in RUN/teachers/t<i>/, RUN/student/ and RUN/finetune/)") from err
     expected = _read_sidecar(fs, location)
@@ -303,9 +304,9 @@ def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | 
     fs, location = locate(path, fs)
     data = _read_verified(fs, location)
     if data[:4] != ZIP_MAGIC:
-        raise CheckpointError(f"checkpoint {location} is not a PyTorch checkpoint archive (it starts with "
-                              f"{data[:8]!r}, a torch.save archive with b'PK\\x03\\x04'): the file is damaged or "
-                              f"not a checkpoint; give a ckpt-*.pt written by distillflow") from None
+        raise CheckpointError(f"checkpoint {location} is not a PyTorch checkpoint archive (its first bytes are "
+                              f"{data[:8]!r}, not the zip signature b'PK\\x03\\x04' of torch.save): the file is "
+                              f"damaged or not a checkpoint; give a ckpt-*.pt written by distillflow")
     try:
         state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
@@ -313,9 +314,10 @@ def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | 
         if culprit is None:
             raise CheckpointError(f"checkpoint {location} cannot be read: its archive is damaged "
                                   f"({_torch_detail(err)}); give a ckpt-*.pt written by distillflow") from err
-        raise CheckpointError(f"checkpoint {location} refused: it holds {culprit.group(1)}, an object other than "
-                              f"tensors and plain containers, which this project never loads (not loaded, nothing "
-                              f"executed). Only use checkpoints written by distillflow") from err
+        raise CheckpointError(f"checkpoint {location} refused: contains objects other than tensors and plain "
+                              f"containers, which weights-only loading does not allow (not loaded, nothing "
+                              f"executed). Only use checkpoints written by distillflow. [found {culprit.group(1)}]"
+                              ) from err
     except Exception as err:  # torch raises RuntimeError/EOFError/ValueError/... for a damaged archive
         raise CheckpointError(f"checkpoint {location} cannot be read by torch.load ({type(err).__name__}: "
                               f"{_torch_detail(err)}); delete it to fall back to an older checkpoint") from err

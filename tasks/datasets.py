@@ -561,8 +561,10 @@ class VideoDataset(FlowDataset):
             width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         finally:
             cap.release()
-        if width > 0 and height > 0:  # 0 when the container does not say: the decoded frames are checked instead
-            check_frame_size(f"video {self.path} (frames of)", height, width)
+        #: (H, W) the container announces (None when it does not say); check_dataset checks the minimum side
+        self.size = (height, width) if width > 0 and height > 0 else None
+        if self.size is not None:
+            check_frame_size(f"video {self.path} (frames of)", height, width, minimum=False)
 
     def _count(self, limit: int | None) -> int:
         """Number of decodable frames (up to ``limit``), by grabbing through the file once."""
@@ -591,7 +593,7 @@ class VideoDataset(FlowDataset):
         if not ok:
             raise DataError(f"cannot decode frame {index} of video {self.path} (the file is damaged)")
         self._pos += 1
-        check_frame_size(f"frame {index} of video {self.path}", *bgr.shape[:2])
+        check_frame_size(f"frame {index} of video {self.path}", *bgr.shape[:2], minimum=False)
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
         self._cache = (index, rgb)
         return rgb
@@ -698,10 +700,12 @@ def check_dataset(spec: str) -> FlowDataset:
     if len(dataset) == 0:
         raise DataError(f"dataset {spec!r} has no image pairs: check the path and its layout")
     if not isinstance(dataset, PairDataset):
-        # generated (synthetic: its size option), bundled (motorcycle) or a video (checked from its header when
-        # opened), whose frames share one size
+        # generated (synthetic: its size option), bundled (motorcycle) or a video (the size its header announces),
+        # whose frames share one size
         if getattr(dataset, "size", None) is not None:
-            check_frame_size(f"dataset SPEC {spec!r} (frames of)", *dataset.size)
+            where = f"video {dataset.path} (frames of)" if isinstance(dataset, VideoDataset) else \
+                f"dataset SPEC {spec!r} (frames of)"
+            check_frame_size(where, *dataset.size)
         return dataset
     sizes: dict[Path, tuple[int, int]] = {}
 

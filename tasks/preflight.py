@@ -142,12 +142,12 @@ def check_outputs(*, inputs: list, outputs: dict[str, tuple[str | None, tuple[st
         if not path:
             continue
         out = Path(path).expanduser()
-        if out.suffix.lower() not in allowed:
-            raise ConfigError(f"{flag} {out}: unknown output extension {out.suffix or '(none)'!r}; name the file "
-                              f"with one of {', '.join(allowed)}")
         if out.is_dir():
             raise ConfigError(f"{flag} {out} is an existing folder; give a file name inside it, e.g. "
                               f"{out / ('flow' + allowed[0])}")
+        if out.suffix.lower() not in allowed:
+            raise ConfigError(f"{flag} {out}: unknown output extension {out.suffix or '(none)'!r}; name the file "
+                              f"with one of {', '.join(allowed)}")
         if not out.resolve().parent.is_dir():
             raise ConfigError(f"{flag} {out}: the folder {out.resolve().parent} does not exist; create it first "
                               f"(mkdir -p) or write elsewhere")

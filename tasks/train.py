@@ -152,14 +152,24 @@ def _remove_temp_files(fs) -> None:
     # object stores have no temp names: their objects appear only once fully uploaded (tasks.storage)
 
 
-def read_state(out_dir) -> dict | None:
-    """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent or unreadable."""
+def read_state(out_dir, *, warn: Callable[[str], None] | None = None) -> dict | None:
+    """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent or unreadable (``warn``
+    names a damaged one: the stage is then judged from its checkpoints alone)."""
     from tasks.storage import StorageNotFoundError
 
+    fs = _stage_fs(out_dir)
     try:
-        return json.loads(_stage_fs(out_dir).read_text("state.json"))
-    except (StorageNotFoundError, OSError, ValueError):
+        state = json.loads(fs.read_text("state.json"))
+    except StorageNotFoundError:
         return None
+    except (OSError, ValueError) as err:
+        state = err
+    if isinstance(state, dict):
+        return state
+    if warn is not None:
+        warn(f"{fs.join('state.json')} is damaged ({str(state)[:80] or type(state).__name__}); the stage is judged "
+             f"from its checkpoints (it resumes from the newest valid one and is finished again)")
+    return None
 
 
 def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, out_dir: str | Path, seed: int,
