@@ -1,0 +1,164 @@
+"""Hardening round 2 at the API level: run directories that hold no work never hold a user hostage, a stage
+command continues the run it is pointed at with its config, damaged bookkeeping files are warned about by name,
+limits are configurable, outputs never overwrite inputs (links included), and evaluation says what its means
+leave out."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+import pytest
+
+from orchestrator import driver
+from orchestrator.progress import ProgressBoard
+from orchestrator.rundir import RunDirectory
+from tasks.config import config_hash, load_config
+from tasks.errors import ConfigError, DataError
+from tasks.evaluate import evaluate, format_table
+from tasks.limits import MAX_PIXELS_ENV, check_frame_size, max_pixels
+from tasks.preflight import check_outputs
+from tasks.sample import FlowDataset, FlowSample
+from tasks.train import read_state
+
+
+def _stage_args(command: str, run_dir, **kw) -> argparse.Namespace:
+    base = dict(command=command, preset=None, config=None, run_dir=str(run_dir), overrides=[], data=None,
+                eval=None, teachers=None, address=None, num_cpus=None)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+# ---------------------------------------------------------------- class 2: run directories
+
+def test_a_run_directory_without_work_takes_the_new_config_one_with_work_is_refused(tmp_path):
+    """A first command that failed before any step left only config.yaml/hash: the corrected command proceeds
+    (with a warning) instead of demanding --force; once a checkpoint exists, another config is refused."""
+    root = tmp_path / "run"
+    warnings: list[str] = []
+    RunDirectory.open(root, load_config(preset="tiny", overrides=["teacher.steps=7"]))
+    fixed = load_config(preset="tiny")
+    run = RunDirectory.open(root, fixed, warn=warnings.append)
+    assert (root / "config.hash").read_text().strip() == config_hash(fixed)
+    assert any("holds no checkpoint" in w for w in warnings), warnings
+    (root / "teachers" / "t0").mkdir(parents=True)
+    (root / "teachers" / "t0" / "ckpt-00000005.pt").write_bytes(b"x")
+    assert run.holds_work()
+    with pytest.raises(ConfigError, match="another config"):
+        RunDirectory.open(root, load_config(preset="tiny", overrides=["seed=3"]))
+
+
+def test_a_hand_edited_config_yaml_is_warned_about_by_name(tmp_path):
+    root = tmp_path / "run"
+    cfg = load_config(preset="tiny")
+    RunDirectory.open(root, cfg)
+    text = (root / "config.yaml").read_text()
+    (root / "config.yaml").write_text(text.replace("seed: 0", "seed: 5"))
+    warnings: list[str] = []
+    RunDirectory.open(root, cfg, warn=warnings.append)
+    assert len(warnings) == 1 and str(root / "config.yaml") in warnings[0] and "edited" in warnings[0]
+    warnings.clear()
+    RunDirectory.open(root, cfg, warn=warnings.append)  # rewritten from the command's config: silent again
+    assert warnings == []
+
+
+def test_a_stage_command_on_an_existing_run_directory_reads_its_config(tmp_path):
+    """`distillflow teachers --run-dir RUN` on a tiny run: the run's config, not the demo preset; --set still
+    applies on top, and an explicit --preset wins."""
+    root = tmp_path / "run"
+    tiny = load_config(preset="tiny")
+    RunDirectory.open(root, tiny)
+    cfg = driver.resolve_config(_stage_args("teachers", root))
+    assert cfg.preset == "tiny" and config_hash(cfg) == config_hash(tiny)
+    cfg = driver.resolve_config(_stage_args("student", root, overrides=["student.steps=3"]))
+    assert cfg.student.steps == 3 and cfg.teacher.steps == tiny.teacher.steps
+    assert driver.resolve_config(_stage_args("teachers", root, preset="demo")).preset == "demo"
+    assert driver.resolve_config(_stage_args("run", root)).preset == "demo"  # `run` takes its preset as given
+
+
+def test_damaged_state_and_manifest_files_are_warned_about_by_name(tmp_path):
+    stage = tmp_path / "stage"
+    stage.mkdir()
+    (stage / "state.json").write_text('{"step": 3, "fini')
+    warnings: list[str] = []
+    assert read_state(stage, warn=warnings.append) is None
+    assert len(warnings) == 1 and str(stage / "state.json") in warnings[0]
+    run = RunDirectory.open(tmp_path / "run", load_config(preset="tiny"), warn=warnings.append)
+    (tmp_path / "run" / "labels").mkdir()
+    (tmp_path / "run" / "labels" / "manifest.json").write_bytes(b"\x00\x01 not json")
+    assert run.read_manifest(run.path("labels")) == {}
+    assert "manifest.json" in warnings[-1] and "damaged" in warnings[-1]
+
+
+# ---------------------------------------------------------------- class 1: limits
+
+def test_max_pixels_is_configurable_and_checked(monkeypatch):
+    monkeypatch.delenv(MAX_PIXELS_ENV, raising=False)
+    check_frame_size("f.png", 4000, 8000)  # 32 MP: within the default
+    monkeypatch.setenv(MAX_PIXELS_ENV, "1000000")
+    assert max_pixels() == 1_000_000
+    with pytest.raises(DataError, match=r"f\.png is 8000×4000 = 32,000,000 pixels.*1,000,000"):
+        check_frame_size("f.png", 4000, 8000)
+    monkeypatch.setenv(MAX_PIXELS_ENV, "lots")
+    with pytest.raises(ConfigError, match=MAX_PIXELS_ENV):
+        max_pixels()
+
+
+# ---------------------------------------------------------------- class 4: outputs
+
+def test_an_output_that_is_a_hard_link_to_an_input_is_refused(tmp_path):
+    frame = tmp_path / "frame.png"
+    frame.write_bytes(b"frame")
+    os.link(frame, tmp_path / "alias.png")
+    with pytest.raises(ConfigError, match="is an input"):
+        check_outputs(inputs=[str(frame)], outputs={"-o": (str(tmp_path / "alias.png"), (".png",))})
+    with pytest.raises(ConfigError, match="is an input"):  # the checkpoint's sidecar is an input too
+        check_outputs(inputs=[str(tmp_path / "c.pt")], outputs={"-o": (str(tmp_path / "c.pt.sha256"), (".sha256",))})
+    check_outputs(inputs=[str(frame)], outputs={"-o": (str(tmp_path / "flow.flo"), (".flo",)), "--vis": (None, ())})
+
+
+# ---------------------------------------------------------------- class 5: metrics never go missing silently
+
+class _Scenes(FlowDataset):
+    """Three 32×32 sequences: full GT with occlusion; GT all NaN; GT without an occlusion mask."""
+
+    name, labelled = "scenes", True
+
+    def __init__(self):
+        h = w = 32
+        img = np.zeros((h, w, 3), np.float32)
+        flow = np.ones((h, w, 2), np.float32)
+        occ = np.zeros((h, w), bool)
+        occ[:, :8] = True
+        self.samples = [FlowSample("good", "t", img, img, flow=flow, valid=np.ones((h, w), bool), occ=occ),
+                        FlowSample("all-nan", "t", img, img, flow=np.full((h, w, 2), np.nan, np.float32), occ=occ),
+                        FlowSample("no-occ", "t", img, img, flow=flow)]
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        return self.samples[i]
+
+
+def test_evaluation_counts_and_warns_once_about_left_out_sequences():
+    warnings: list[str] = []
+    result = evaluate(_Scenes(), lambda s: np.zeros_like(s.flow), method="zero", warn=warnings.append)
+    assert result["mean_over"]["epe_all"] == 2 and result["mean_over"]["epe_noc"] == 1
+    assert result["left_out"]["epe_all"] == {
+        "no valid ground-truth pixel (all unknown, NaN/Inf or masked invalid)": ["all-nan"]}
+    assert "no-occ" in next(ids for reason, ids in result["left_out"]["epe_noc"].items() if "occlusion" in reason)
+    assert len(warnings) == 1 and "all-nan" in warnings[0] and "no-occ" in warnings[0]
+    assert json.dumps(result)  # still JSON for --json
+    over = format_table(result).splitlines()[-1].split()
+    assert over[0] == "over" and over[1] == "2/3" and over[2] == "1/3"
+
+
+def test_progress_log_lines_are_printed_once_per_step(capsys):
+    board = ProgressBoard(enabled=False)
+    board.add("t0", total=10, desc="t0")
+    for _ in range(4):
+        board.update("t0", {"step": 10, "loss": 0.5, "eta_s": 0})
+    assert capsys.readouterr().err.count("step 10/10") == 1
