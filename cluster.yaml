@@ -1,6 +1,11 @@
 # Ray cluster launcher config for DistillFlow: one CPU head (driver, labelling tasks) and GPU workers
-# (teacher and student actors). Start it with `ray up cluster.yaml`, then submit the job:
-#   ray job submit --address http://<head>:8265 --working-dir . -- distillflow run --preset paper --run-dir s3://bucket/run
+# (teacher and student actors). Start it with `ray up cluster.yaml`, forward the dashboard port over SSH, and submit:
+#   ray dashboard cluster.yaml            # keeps running: forwards the head's 127.0.0.1:8265 to this machine's
+#   ray job submit --address http://127.0.0.1:8265 --working-dir . -- distillflow run --preset paper --run-dir s3://bucket/run
+# The dashboard and its job API run any code submitted to them, so the head binds them to loopback only
+# (--dashboard-host=127.0.0.1): only someone who can SSH into the head reaches them. Keep Ray's token
+# authentication on (RAY_AUTH_MODE=token where you submit; never set it to disabled), and open no port of the
+# head's security group beyond SSH.
 cluster_name: distillflow
 
 max_workers: 4
@@ -47,7 +52,7 @@ setup_commands:
 
 head_start_ray_commands:
   - ray stop
-  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
+  - ray start --head --port=6379 --dashboard-host=127.0.0.1 --autoscaling-config=~/ray_bootstrap_config.yaml
 
 worker_start_ray_commands:
   - ray stop

@@ -25,12 +25,35 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
     address = address or os.environ.get("RAY_ADDRESS")
     env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}}
     if address:
+        check_reachable(address)
         ray.init(address=address, runtime_env=env, log_to_driver=True)
         return True
     with _loopback_only():
         ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  runtime_env=env, log_to_driver=True)
     return True
+
+
+def check_reachable(address: str, *, timeout_s: float = 5.0) -> None:
+    """ConfigError when nothing accepts a TCP connection at a ``host:port`` (or ``ray://host:port``) address within
+    ``timeout_s``: ray.init would otherwise retry for minutes (Ray rewrites the address it reports). ``auto`` and
+    addresses without a port are left to Ray."""
+    import socket
+
+    from tasks.errors import ConfigError
+
+    text = address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = text.rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return
+    except OSError as err:
+        raise ConfigError(f"--address / ray.address {address}: nothing accepts connections there "
+                          f"({err.strerror or err}; waited {timeout_s:.0f} s). Start the cluster first (ray start "
+                          f"--head, or ray up cluster.yaml), fix the address, or leave it out to start a local "
+                          f"Ray") from None
 
 
 @contextlib.contextmanager

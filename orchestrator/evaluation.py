@@ -70,13 +70,14 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
                 dataset = dataset or open_dataset(spec)
                 predictors.setdefault(name, _predictor(name, paths, cfg, device))
                 t0 = time.perf_counter()
-                result = evaluate(dataset, predictors[name], method=name)
+                result = evaluate(dataset, predictors[name], method=name,
+                                  warn=lambda m, name=name: board.warn(f"{name}: {m}"))
                 result["wall_s"] = round(time.perf_counter() - t0, 2)
                 cache[key] = result
                 run.write_text(cache_path, json.dumps(cache))
                 computed += 1
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
-                            "sequences": result["sequences"]})
+                            "mean_over": result.get("mean_over", {}), "sequences": result["sequences"]})
         if dataset is not None or not run.is_file(run.path("vis", figure_name(spec))):
             dataset = dataset or open_dataset(spec)
             for name, paths in models.items():
@@ -108,5 +109,5 @@ def figure_png(sample, predictors: dict) -> bytes:
             confidence = (~pred["occ"]).astype(np.uint8) * 255
     if confidence is not None:
         panels.append(("confidence", np.repeat(confidence[..., None], 3, axis=2)))
-    grid = labelled_grid(panels, columns=min(4, len(panels)))
+    grid = labelled_grid(panels, columns=min(4, len(panels)), border=1)
     return encode_image(grid.astype(np.uint8), ".png")

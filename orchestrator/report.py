@@ -16,8 +16,15 @@ def _cell(value) -> str:
     return "-" if value is None else f"{float(value):.3f}"
 
 
+def _mean_cell(result: dict, column: str) -> str:
+    """A mean, followed by (n/N) when it covers only n of the N sequences (the others had no value there)."""
+    text = _cell(result["mean"].get(column))
+    total, over = len(result.get("sequences", [])), (result.get("mean_over") or {}).get(column)
+    return text if over is None or over in (0, total) else f"{text} ({over}/{total})"
+
+
 def _rows(report: dict) -> list[list[str]]:
-    return [[r["dataset"], r["model"], *(_cell(r["mean"].get(c)) for c in COLUMNS)] for r in report["results"]]
+    return [[r["dataset"], r["model"], *(_mean_cell(r, c) for c in COLUMNS)] for r in report["results"]]
 
 
 def results_table(report: dict) -> str:
@@ -57,6 +64,6 @@ def _flat(info: dict, prefix: str = "") -> dict:
     for k, v in info.items():
         if isinstance(v, dict):
             out.update(_flat(v, f"{prefix}{k}."))
-        elif k != "fingerprint":
+        elif k != "fingerprint" and v is not None:  # None = not applicable (e.g. resumed_from of a fresh stage)
             out[f"{prefix}{k}"] = v
     return out

@@ -117,10 +117,13 @@ def labelled_grid(
     columns: int | None = None,
     panel_height: int | None = None,
     gap: int = 4,
+    border: int = 0,
 ) -> np.ndarray:
     """Panels side by side (``columns`` per row, default all) with a title strip above each; uint8 RGB.
 
-    Each panel is resized to ``panel_height`` (default: the first panel's height), keeping its aspect ratio.
+    Each panel is resized to ``panel_height`` (default: the first panel's height), keeping its aspect ratio;
+    ``border`` > 0 draws a grey frame that wide on each panel's edge (a white confidence mask stays visible on the
+    white page).
     """
     if not panels:
         raise ValueError("labelled_grid needs at least one (title, image) panel")
@@ -133,7 +136,10 @@ def labelled_grid(
     for img in images:
         width = max(1, round(img.shape[1] * height / img.shape[0]))
         interp = cv2.INTER_AREA if width < img.shape[1] else cv2.INTER_NEAREST
-        resized.append(cv2.resize(img, (width, height), interpolation=interp))
+        panel = np.ascontiguousarray(cv2.resize(img, (width, height), interpolation=interp))
+        if border > 0:
+            cv2.rectangle(panel, (0, 0), (panel.shape[1] - 1, panel.shape[0] - 1), (128, 128, 128), border)
+        resized.append(panel)
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, max(0.35, height / 480.0), 1
     strip = int(cv2.getTextSize("Ag", font, scale, thick)[0][1] * 2.2) + 4
     tiles = []

@@ -118,6 +118,7 @@ class TrainResult:
     finished: bool
     resumed_from: int | None
     checkpoints: list[str]
+    #: the smoothed (EMA 0.9) loss at the end, as in the progress log and state.json
     last_loss: float | None
     wall_s: float
     data_wait_s: float
@@ -273,7 +274,9 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                                      {k: float(v) for k, v in terms.items()}, done_steps >= total))
     finally:
         prefetch.close()
-    return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints, last_loss,
+    # last_loss is the smoothed loss the progress log and state.json show (the raw last step is noisier)
+    return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints,
+                       ema if ema is not None else last_loss,
                        time.perf_counter() - t_start, prefetch.wait_s, skipped)
 
 

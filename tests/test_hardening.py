@@ -162,3 +162,51 @@ def test_progress_log_lines_are_printed_once_per_step(capsys):
     for _ in range(4):
         board.update("t0", {"step": 10, "loss": 0.5, "eta_s": 0})
     assert capsys.readouterr().err.count("step 10/10") == 1
+
+
+# ---------------------------------------------------------------- also: report, pictures, cluster, --address
+
+def test_report_leaves_out_none_and_marks_partial_means():
+    from orchestrator.report import render_markdown
+
+    report = {"preset": "tiny", "wall_s": 1.0, "recomputed": [],
+              "stages": {"teachers": {"t0": {"status": "trained", "resumed_from": None, "last_loss": 0.5}}},
+              "results": [{"dataset": "d", "model": "student", "mean": {"epe_all": 1.0, "epe_noc": 2.0},
+                           "mean_over": {"epe_all": 3, "epe_noc": 2}, "sequences": [{}, {}, {}]}]}
+    text = render_markdown(report)
+    assert "resumed_from" not in text and "None" not in text and "last_loss 0.5" in text
+    assert "| 1.000 |" in text and "2.000 (2/3)" in text
+
+
+def test_picture_panels_get_a_border_white_on_white_stays_visible():
+    from tasks.flow_vis import labelled_grid
+
+    white = np.ones((20, 30), bool)
+    plain = labelled_grid([("conf", white)])
+    framed = labelled_grid([("conf", white)], border=1)
+    strip = plain.shape[0] - 20
+    assert plain[strip:].min() == 255 and framed[strip].max() < 255 and framed[-1].max() < 255
+    assert framed[strip + 10, 15].min() == 255  # inside untouched
+
+
+def test_cluster_dashboard_binds_loopback():
+    import yaml
+
+    from tests.ray_helpers import REPO
+
+    cluster = yaml.safe_load((REPO / "cluster.yaml").read_text())
+    head = " ".join(cluster["head_start_ray_commands"])
+    assert "--dashboard-host=127.0.0.1" in head and "0.0.0.0" not in head
+
+
+def test_an_address_with_nothing_listening_is_refused_quickly():
+    import socket
+
+    from orchestrator.actors import check_reachable
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConfigError, match=rf"127\.0\.0\.1:{port}: nothing accepts connections"):
+        check_reachable(f"127.0.0.1:{port}", timeout_s=2.0)
+    check_reachable("auto")  # left to Ray
