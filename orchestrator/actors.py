@@ -6,6 +6,7 @@ Everything here only forwards to ``tasks/``; paths (never tensors or state dicts
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import threading
 from dataclasses import asdict
@@ -28,10 +29,18 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
         check_reachable(address)
         ray.init(address=address, runtime_env=env, log_to_driver=True)
         return True
+    # token authentication stays on (Ray 2.60's default for a new local cluster); its notice that it is, and
+    # Ray's INFO banner, are kept out of a local run's output
+    logging.getLogger("ray._private.authentication.authentication_token_setup").addFilter(_quiet_token_notice)
     with _loopback_only():
         ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
-                 runtime_env=env, log_to_driver=True)
+                 runtime_env=env, log_to_driver=True, logging_level=logging.WARNING)
     return True
+
+
+def _quiet_token_notice(record: logging.LogRecord) -> bool:
+    """Drop Ray's "Token authentication is enabled" notice (expected here); every other record passes."""
+    return not str(record.msg).startswith("Token authentication is enabled")
 
 
 def check_reachable(address: str, *, timeout_s: float = 5.0) -> None:
