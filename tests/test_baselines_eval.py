@@ -102,9 +102,10 @@ def test_evaluate_rows_mean_and_occ_f1():
     }
     table = format_table(res)
     lines = table.splitlines()
-    assert lines[0] == "m on tiny" and lines[-1].startswith("mean")
+    assert lines[0] == "m on tiny" and lines[-2].startswith("mean")
     assert len({len(line) for line in lines[1:]}) == 1  # aligned columns
-    assert "   -" in lines[4] and "2.500" in lines[-1] and "0.667" in lines[3]
+    assert "   -" in lines[4] and "2.500" in lines[-2] and "0.667" in lines[3]
+    assert lines[-1].split() == ["over", "2/2", "1/2", "1/2", "2/2", "1/2"]  # how many sequences each mean is over
 
 
 def test_evaluate_disparity_rows():
