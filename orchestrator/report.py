@@ -12,19 +12,26 @@ def figure_name(spec: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:60] + ".png"
 
 
-def _cell(value) -> str:
-    return "-" if value is None else f"{float(value):.3f}"
+def _cell(value, std=None) -> str:
+    """3 decimals, '-' for None, 'mean ± std' where a std is given."""
+    if value is None:
+        return "-"
+    return f"{float(value):.3f}" + ("" if std is None else f" ± {float(std):.3f}")
+
+
+def _model_name(row: dict) -> str:
+    return f"{row['model']} ({row['members']} members)" if "members" in row else row["model"]
 
 
 def _mean_cell(result: dict, column: str) -> str:
     """A mean, followed by (n/N) when it covers only n of the N sequences (the others had no value there)."""
-    text = _cell(result["mean"].get(column))
+    text = _cell(result["mean"].get(column), result.get("std", {}).get(column))
     total, over = len(result.get("sequences", [])), (result.get("mean_over") or {}).get(column)
     return text if over is None or over in (0, total) else f"{text} ({over}/{total})"
 
 
 def _rows(report: dict) -> list[list[str]]:
-    return [[r["dataset"], r["model"], *(_mean_cell(r, c) for c in COLUMNS)] for r in report["results"]]
+    return [[r["dataset"], _model_name(r), *(_mean_cell(r, c) for c in COLUMNS)] for r in report["results"]]
 
 
 def results_table(report: dict) -> str:
