@@ -90,10 +90,7 @@ def main(args: argparse.Namespace) -> int:
             print(json.dumps(stage_labels(cfg, run, board, allow_partial=args.allow_partial), indent=2))
         elif args.command == "student":
             print(json.dumps(stage_student(cfg, run, board), indent=2))
-        elif args.command == "finetune":
-            if not cfg.finetune.enabled:
-                raise ConfigError("fine-tuning is off in this config; enable it with --set finetune.enabled=true "
-                                  "--set 'finetune.data=[\"sintel:ROOT\"]' (labelled data)")
+        elif args.command == "finetune":  # preflight refused it when fine-tuning is off
             print(json.dumps(stage_finetune(cfg, run, board), indent=2))
     finally:
         board.close()

@@ -620,6 +620,9 @@ class VideoDataset(FlowDataset):
 def _video(spec: DatasetSpec, name: str) -> VideoDataset:
     """``video:FILE?step=N&max_frames=N``."""
     path = Path(spec.path).expanduser()
+    if path.is_dir():
+        raise DataError(f"video file {path} is a folder: give the video file itself, or use 'frames:{path}' for a "
+                        f"folder of frames")
     if not path.is_file():
         raise DataError(f"video file {path} does not exist: fix the path in the SPEC 'video:FILE'")
     step = _positive_int(spec.options, "step", 1, name)

@@ -16,6 +16,9 @@ from tasks.errors import CheckpointError, ConfigError, DataError
 
 def preflight(cfg: Config, command: str, *, run_root: str | None = None) -> None:
     """All the checks a pipeline ``command`` (run | teachers | label | student | finetune) needs before it starts."""
+    if command == "finetune" and not cfg.finetune.enabled:
+        raise ConfigError("fine-tuning is off in this config; enable it with --set finetune.enabled=true "
+                          "--set 'finetune.data=[\"sintel:ROOT\"]' (labelled data)")
     check_model(cfg)
     init_teacher_index(cfg)
     check_init_checkpoint(cfg)
@@ -53,6 +56,9 @@ def check_init_checkpoint(cfg: Config) -> None:
     from tasks import checkpoint as ckpt
 
     source = cfg.teacher.init_checkpoint
+    if source and "://" not in source and os.path.isdir(os.path.expanduser(source)):
+        raise ConfigError(f"teacher.init_checkpoint = {source} is a folder, not a checkpoint file: give a ckpt-*.pt "
+                          f"inside it (its .sha256 sidecar beside it)")
     if not source or not ckpt.verify_checkpoint(source):
         return
     from models import build_model

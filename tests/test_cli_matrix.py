@@ -134,8 +134,12 @@ def _cases(ns) -> dict:
     runs = ns.root / "runs"
     tiny = ["--preset", "tiny", "--no-progress"]
 
+    # finetune runs only when enabled on labelled data: its cases enable it, so each bad input is the one refused
+    finetune_on = ["--set", "finetune.enabled=true", "--set", 'finetune.data=["synthetic?split=test&n=2"]']
+
     def pipe(command: str, name: str, *extra: str) -> list[str]:
-        return [command, *tiny, "--run-dir", str(runs / f"{command}-{name}"), *extra]
+        on = finetune_on if command == "finetune" else []
+        return [command, *tiny, "--run-dir", str(runs / f"{command}-{name}"), *on, *extra]
 
     def infer(img1, img2, out, *extra, checkpoint=None):
         return ["infer", "--checkpoint", str(checkpoint or ns.checkpoint), str(img1), str(img2), "-o", str(out),
@@ -166,11 +170,18 @@ def _cases(ns) -> dict:
                                              ["100000×100000", "limit"])
         cases[f"{c}-video-too-small"] = (pipe(c, "video", "--data", f"video:{ns.video_small}"),
                                          [str(ns.video_small), "16×12", "minimum side"])
-        cases[f"{c}-run-dir-inside-dataset"] = ([c, *tiny, "--data", f"frames:{ns.frames}", "--run-dir",
-                                                 str(ns.frames / "run")], [str(ns.frames), "choose a --run-dir"])
+        cases[f"{c}-run-dir-inside-dataset"] = ([c, *tiny, *(finetune_on if c == "finetune" else []), "--data",
+                                                 f"frames:{ns.frames}", "--run-dir", str(ns.frames / "run")],
+                                                [str(ns.frames), "choose a --run-dir"])
         cases[f"{c}-init-checkpoint-other-model"] = (
             pipe(c, "initck", "--set", f"teacher.init_checkpoint={ns.checkpoint}", "--set", "model.arch=pwc"),
             [f"teacher.init_checkpoint = {ns.checkpoint}", "irr_pwc", "pwc"])
+    cases["run-video-is-a-folder"] = (pipe("run", "vdir", "--data", f"video:{ns.frames}"),
+                                      [str(ns.frames), "is a folder", "frames:"])
+    cases["teachers-init-checkpoint-is-a-folder"] = (
+        pipe("teachers", "initdir", "--set", f"teacher.init_checkpoint={ns.ckpt_dir}"),
+        [f"teacher.init_checkpoint = {ns.ckpt_dir}", "is a folder"])
+    cases["finetune-not-enabled"] = (["finetune", *tiny, "--run-dir", str(runs / "finetune-off")], ["fine-tuning is off", "finetune.enabled=true"])
     cases["run-eval-unlabelled"] = (pipe("run", "evalfr", "--eval", f"frames:{ns.frames}"),
                                     ["eval_data", f"frames:{ns.frames}", "no ground truth"])
     cases["finetune-data-unlabelled"] = (
