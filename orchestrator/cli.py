@@ -117,16 +117,17 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     check_outputs(inputs=[args.img1, args.img2, args.checkpoint],
                   outputs={"-o": (args.output, tuple(FLOW_OUTPUTS)), "--vis": (args.vis, PICTURE_OUTPUTS),
                            "--confidence": (args.confidence, PICTURE_OUTPUTS)})
-    (h1, w1), (h2, w2) = image_size(args.img1), image_size(args.img2)  # headers: nothing decoded yet
-    if (h1, w1) != (h2, w2):
-        raise DataError(f"{args.img1} is {w1}×{h1} but {args.img2} is {w2}×{h2}; both frames of a pair must have "
-                        f"the same size")
-    check_frame_size(args.img1, h1, w1)
+    def same_size(size1: tuple, size2: tuple) -> None:
+        if tuple(size1[:2]) != tuple(size2[:2]):
+            raise DataError(f"{args.img1} is {size1[1]}×{size1[0]} but {args.img2} is {size2[1]}×{size2[0]}; both "
+                            f"frames of a pair must have the same size")
+
+    size = image_size(args.img1)
+    same_size(size, image_size(args.img2))  # from the headers: nothing decoded yet
+    check_frame_size(args.img1, *size)
     predictor = FlowPredictor(args.checkpoint, device=args.device)
     img1, img2 = read_image(args.img1), read_image(args.img2)
-    if img1.shape != img2.shape:  # a header that lied about the size
-        raise DataError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
-                        f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
+    same_size(img1.shape, img2.shape)  # a header that lied about the size
     out = predictor.predict(img1, img2)
     if args.output.lower().endswith(".png"):
         write_kitti_flow(args.output, out["flow"])

@@ -101,8 +101,9 @@ class RunDirectory:
             found = f"unreadable ({str(err).splitlines()[0][:120] if str(err) else type(err).__name__})"
         if found != recorded_hash:
             self.warn(f"{location} does not match {self.path('config.hash')} (config {found}, recorded "
-                      f"{recorded_hash}): it was edited by hand or damaged. Edits there change nothing; give "
-                      f"settings with --set or --config. It is rewritten from this command's config")
+                      f"{recorded_hash}): it was edited by hand, damaged, or written by another version. Edits "
+                      f"there change nothing (give settings with --set or --config); the file is rewritten from "
+                      f"the config of the command that uses this run directory")
 
     #: file names whose presence means a run directory holds work (a trained step, a shard, a result)
     WORK_FILES = re.compile(r"ckpt-\d+\.pt|.*\.parquet|manifest\.json|cache\.json|report\.json")
