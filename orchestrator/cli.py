@@ -59,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--method", choices=("zero", "dis", "farneback"), help="a classical baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("infer", help="flow of one image pair with a checkpoint")
     p.add_argument("--checkpoint", required=True, metavar="PATH")
@@ -83,10 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tasks.datasets import open_dataset
-    from tasks.evaluate import evaluate, format_table
+    from tasks.datasets import check_dataset
+    from tasks.evaluate import evaluate, format_table, require_labelled
 
-    dataset = open_dataset(args.dataset)
+    # every pair checked from its headers (sizes, limits, GT files) before a frame is decoded or a model loaded
+    dataset = require_labelled(check_dataset(args.dataset))
     if args.method is not None:
         from tasks.baselines import classical_flow
 
@@ -97,7 +99,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
         method = f"checkpoint:{args.checkpoint}"
         predict = FlowPredictor(args.checkpoint, device=args.device)
-    result = evaluate(dataset, predict, method=method, progress=not args.json)
+    show = not (args.json or args.no_progress) and sys.stderr.isatty()
+    result = evaluate(dataset, predict, method=method, progress=show,
+                      warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     if args.json:
         print(json.dumps(result))
     else:
@@ -108,15 +112,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_infer(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from tasks.flow_io import read_image, write_flo, write_image, write_kitti_flow
+    from tasks.flow_io import image_size, read_image, write_flo, write_image, write_kitti_flow
     from tasks.flow_vis import save_flow_png
     from tasks.infer import FlowPredictor
+    from tasks.limits import check_frame_size
+    from tasks.preflight import FLOW_OUTPUTS, PICTURE_OUTPUTS, check_outputs
 
+    check_outputs(inputs=[args.img1, args.img2, args.checkpoint],
+                  outputs={"-o": (args.output, tuple(FLOW_OUTPUTS)), "--vis": (args.vis, PICTURE_OUTPUTS),
+                           "--confidence": (args.confidence, PICTURE_OUTPUTS)})
+    def same_size(size1: tuple, size2: tuple) -> None:
+        if tuple(size1[:2]) != tuple(size2[:2]):
+            raise DataError(f"{args.img1} is {size1[1]}×{size1[0]} but {args.img2} is {size2[1]}×{size2[0]}; both "
+                            f"frames of a pair must have the same size")
+
+    size = image_size(args.img1)
+    same_size(size, image_size(args.img2))  # from the headers: nothing decoded yet
+    check_frame_size(args.img1, *size)
+    predictor = FlowPredictor(args.checkpoint, device=args.device)
     img1, img2 = read_image(args.img1), read_image(args.img2)
-    if img1.shape != img2.shape:
-        raise DataError(f"{args.img1} is {img1.shape[1]}×{img1.shape[0]} but {args.img2} is "
-                        f"{img2.shape[1]}×{img2.shape[0]}; both frames of a pair must have the same size")
-    out = FlowPredictor(args.checkpoint, device=args.device).predict(img1, img2)
+    same_size(img1.shape, img2.shape)  # a header that lied about the size
+    out = predictor.predict(img1, img2)
     if args.output.lower().endswith(".png"):
         write_kitti_flow(args.output, out["flow"])
     else:

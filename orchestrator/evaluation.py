@@ -102,6 +102,8 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
             out = ray.get(refs[spec])
             cache.update(out["results"])
             computed += len(out["results"])
+            for message in out.get("warnings", []):
+                board.warn(message)
             run.write_text(cache_path, json.dumps(cache))
             run.write_bytes(run.path("vis", figure_name(spec)), out["figure"])
         reused += len(jobs[spec]) - (len(out["results"]) if spec in refs else 0)
@@ -109,7 +111,7 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
         for name, paths in models.items():
             result = of[name, tuple(paths)]
             results.append({"dataset": spec, "model": name, "mean": result["mean"],
-                            "sequences": result["sequences"]})
+                            "mean_over": result.get("mean_over", {}), "sequences": result["sequences"]})
             if name == "ensemble" and len(paths) > 1:
                 # the paper's teachers: every member on its own, mean ± std over the members
                 members = [of["member", (p,)] for p in paths]
@@ -131,13 +133,15 @@ def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: lis
     device = choose_device(assigned_device(cfg.device))
     dataset = open_dataset(spec)
     predictors = {name: _predictor(name, paths, cfg, device) for name, paths in models.items()}
-    results = {}
+    results, warnings = {}, []
     for key, name, paths in todo:
         predictor = predictors[name] if name in models else _predictor(name, paths, cfg, device)
+        # the models' evaluations say what their means leave out (each member's alone would repeat it)
+        warn = (lambda m, name=name: warnings.append(f"{name}: {m}")) if name in models else None
         t0 = time.perf_counter()
-        results[key] = evaluate(dataset, predictor, method=name)
+        results[key] = evaluate(dataset, predictor, method=name, warn=warn)
         results[key]["wall_s"] = round(time.perf_counter() - t0, 2)
-    return {"results": results, "figure": figure_png(dataset[0], predictors)}
+    return {"results": results, "figure": figure_png(dataset[0], predictors), "warnings": warnings}
 
 
 #: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)
@@ -169,5 +173,5 @@ def figure_png(sample, predictors: dict) -> bytes:
             confidence = (~pred["occ"]).astype(np.uint8) * 255
     if confidence is not None:
         panels.append(("confidence", np.repeat(confidence[..., None], 3, axis=2)))
-    grid = labelled_grid(panels, columns=min(4, len(panels)))
+    grid = labelled_grid(panels, columns=min(4, len(panels)), border=1)
     return encode_image(grid.astype(np.uint8), ".png")
