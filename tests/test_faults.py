@@ -577,6 +577,7 @@ def test_cli_reports_a_full_disk_in_one_paragraph(reference, tmp_path, monkeypat
     for name in ("a.png", "b.png"):
         cv2.imwrite(str(tmp_path / name), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
     out = tmp_path / "out" / "flow.flo"
+    out.parent.mkdir()  # infer refuses an output folder that does not exist
     disk_full_after(monkeypatch, limit=100, match="flow.flo")
     code = cli.main(["infer", "--checkpoint", run_final(reference.root / "teachers" / "t0"),
                      str(tmp_path / "a.png"), str(tmp_path / "b.png"), "-o", str(out), "--device", "cpu"])
