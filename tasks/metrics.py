@@ -34,9 +34,14 @@ def _mean(values: np.ndarray, mask: np.ndarray) -> float | None:
     return float(values[mask].mean(dtype=np.float64)) if mask.any() else None
 
 
+def _outliers(err: np.ndarray, mag: np.ndarray) -> np.ndarray:
+    """Fl / D1 outliers: error > 3 px and > 5 % of the ground-truth magnitude (KITTI)."""
+    return (err > OUTLIER_ABS_PX) & (err > OUTLIER_REL * mag)
+
+
 def _outlier_percent(err: np.ndarray, mag: np.ndarray, mask: np.ndarray) -> float | None:
     """Percent of masked pixels with err > 3 px and err > 5 % of |gt| (KITTI Fl / D1); None when empty."""
-    outlier = (err > OUTLIER_ABS_PX) & (err > OUTLIER_REL * mag)
+    outlier = _outliers(err, mag)
     return float(100.0 * outlier[mask].mean(dtype=np.float64)) if mask.any() else None
 
 
@@ -83,8 +88,7 @@ def flow_metrics(
 
 def outlier_counts(err: np.ndarray, mag: np.ndarray, mask: np.ndarray) -> tuple[int, int]:
     """(outlier pixels, evaluated pixels) of one image: the counts a dataset's pooled Fl / D1 adds up."""
-    outlier = (err > OUTLIER_ABS_PX) & (err > OUTLIER_REL * mag)
-    return int(np.count_nonzero(outlier & mask)), int(np.count_nonzero(mask))
+    return int(np.count_nonzero(_outliers(err, mag) & mask)), int(np.count_nonzero(mask))
 
 
 def flow_outlier_counts(pred: np.ndarray, gt: np.ndarray, *, valid: np.ndarray | None = None) -> tuple[int, int]:
