@@ -21,6 +21,7 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
     """Join ``address`` (or RAY_ADDRESS, as under ``ray job submit``), else start a local Ray on 127.0.0.1 with no
     dashboard. Returns True when this call started Ray (the caller shuts it down)."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    plain_output()
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS")
@@ -36,6 +37,15 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
         ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  runtime_env=env, log_to_driver=True, logging_level=logging.WARNING)
     return True
+
+
+def plain_output() -> None:
+    """No ANSI colour codes around the ``(StudentActor pid=…)`` prefixes Ray puts on workers' lines when the
+    driver's output is not a terminal (a log file, a pipe, ``ray job logs``); a user's RAY_COLOR_PREFIX wins."""
+    import sys
+
+    if not (getattr(sys.stdout, "isatty", lambda: False)() and getattr(sys.stderr, "isatty", lambda: False)()):
+        os.environ.setdefault("RAY_COLOR_PREFIX", "0")
 
 
 def _quiet_token_notice(record: logging.LogRecord) -> bool:

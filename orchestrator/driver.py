@@ -19,6 +19,7 @@ import os
 import time
 
 import ray
+import yaml
 
 from orchestrator import actors, ddp
 from orchestrator.members import ensemble_members, teacher_init
@@ -29,6 +30,7 @@ from tasks import checkpoint as ckpt
 from tasks.config import Config, config_hash, load_config, to_dict
 from tasks.errors import ConfigError, DataError
 from tasks.preflight import check_inputs, init_teacher_index, preflight  # noqa: F401 (check_inputs: API)
+from tasks.storage import RunFS
 from tasks.stages import teacher_stage_hash
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
@@ -40,16 +42,30 @@ def run_root(args: argparse.Namespace, cfg: Config | None = None) -> str:
     return args.run_dir or os.path.join("runs", preset)
 
 
-def existing_run_config(args: argparse.Namespace) -> str | None:
-    """``RUN/config.yaml`` of an existing local run directory, for a stage command given neither --preset nor
-    --config: a stage continues the run it is pointed at, with that run's config (its --set flags still apply)."""
+def existing_run_config(args: argparse.Namespace) -> dict | None:
+    """The config of an existing run directory (``RUN/config.yaml``, local or a URI such as ``s3://b/run``), for a
+    stage command given neither --preset nor --config: a stage continues the run it is pointed at, with that run's
+    config (its --set flags still apply). None when the directory holds no config yet."""
     if args.command not in ("teachers", "label", "student", "finetune") or args.preset or args.config:
         return None
-    root = run_root(args)
-    if "://" in root and not root.startswith("file://"):
-        return None
-    path = os.path.join(RunDirectory.resolve_root(root), "config.yaml")
-    return path if os.path.isfile(path) else None
+    location = RunDirectory.resolve_root(run_root(args))
+    try:
+        fs = RunFS.open(location)
+        if not fs.is_file("config.yaml"):
+            return None
+        text = fs.read_text("config.yaml")
+    except (OSError, DataError):
+        return None  # nothing readable there yet: the preset's defaults, and RunDirectory.open says what is wrong
+    where = fs.join("config.yaml")
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where} of the run directory is not valid YAML ({exc}): repair it, or pass --preset / "
+                          f"--config explicitly") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} of the run directory should hold a mapping of sections, got "
+                          f"{type(data).__name__}: repair it, or pass --preset / --config explicitly")
+    return data
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
@@ -66,7 +82,9 @@ def resolve_config(args: argparse.Namespace) -> Config:
         overrides.append(f"ray.address={json.dumps(args.address)}")
     if args.num_cpus is not None:
         overrides.append(f"ray.num_cpus={args.num_cpus}")
-    return load_config(preset=args.preset, file=args.config or existing_run_config(args), overrides=overrides)
+    if args.config:
+        return load_config(preset=args.preset, file=args.config, overrides=overrides)
+    return load_config(preset=args.preset, file_data=existing_run_config(args), overrides=overrides)
 
 
 def main(args: argparse.Namespace) -> int:

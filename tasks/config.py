@@ -452,10 +452,13 @@ def _nest(path: list[str], value: Any) -> dict:
 
 
 def load_config(*, preset: str | None = None, file: str | Path | None = None,
-                overrides: list[str] | None = None) -> Config:
-    """Defaults ← preset ← YAML file ← overrides, type-checked and range-checked."""
+                overrides: list[str] | None = None, file_data: dict | None = None) -> Config:
+    """Defaults ← preset ← YAML file (or ``file_data``, a config already read, e.g. a remote run's config.yaml)
+    ← overrides, type-checked and range-checked."""
     data: dict = {}
-    file_data: dict = {}
+    if file_data is not None and file is not None:
+        raise ValueError("load_config takes a file or file_data, not both")
+    file_data = dict(file_data or {})
     if file is not None:
         path = Path(file)
         if path.is_dir():

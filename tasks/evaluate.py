@@ -65,6 +65,20 @@ def outlier_counts(sample: FlowSample, flow: np.ndarray) -> tuple[str, tuple[int
     return None
 
 
+def nonfinite_gt_pixels(sample: FlowSample) -> int:
+    """How many pixels of ``sample`` the metrics leave out because their ground truth is NaN or Inf (pixels the
+    dataset itself marks invalid are not counted: those are the benchmark's own holes, not damage)."""
+    gt = sample.disparity if sample.disparity is not None else sample.flow
+    if gt is None:
+        return 0
+    bad = ~np.isfinite(gt)
+    if bad.ndim == 3:
+        bad = bad.any(axis=-1)
+    if sample.valid is not None:
+        bad &= np.asarray(sample.valid, dtype=bool)
+    return int(bad.sum())
+
+
 def require_labelled(dataset: FlowDataset) -> FlowDataset:
     """The dataset itself when it has ground truth, else DataError (evaluation needs it)."""
     name = getattr(dataset, "name", "") or type(dataset).__name__
@@ -110,11 +124,18 @@ def coverage(rows: list[dict], has_occ: list[bool], predicted_occ: list[bool]) -
 
 
 def coverage_warning(name: str, rows: list[dict], mean_over: dict, left_out: dict,
-                     missing_gt: list[str]) -> str | None:
+                     missing_gt: list[str], left_out_pixels: dict[str, int] | None = None) -> str | None:
     """One warning for what the means leave out: sequences without any valid GT pixel, columns whose mean covers
-    only some sequences, and ground-truth folders the dataset lacks; None when nothing worth saying."""
+    only some sequences, pixels of evaluated sequences whose GT is NaN/Inf, and ground-truth folders the dataset
+    lacks; None when nothing worth saying."""
     total = len(rows)
     parts = []
+    if left_out_pixels:
+        ids = list(left_out_pixels)
+        shown = ", ".join(f"{i} ({left_out_pixels[i]:,})" for i in ids[:3]) + (
+            f" and {len(ids) - 3} more" if len(ids) > 3 else "")
+        parts.append(f"{sum(left_out_pixels.values()):,} pixels of {len(ids)} evaluated sequences left out of every "
+                     f"metric, their ground truth is NaN/Inf: {shown}")
     for c, reasons in left_out.items():
         for reason, ids in reasons.items():
             if reason in _EXPECTED or (mean_over[c] == 0 and "occlusion ground truth" in reason):
@@ -137,7 +158,8 @@ def evaluate(
     warn: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run ``predict(sample)`` (flow H×W×2, or {"flow", "occ"}) on every sample; per-sequence rows, their mean,
-    how many sequences each mean covers (``mean_over``) and why the others were left out (``left_out``), which
+    how many sequences each mean covers (``mean_over``), why the others were left out (``left_out``) and how many
+    pixels of the evaluated ones have NaN/Inf ground truth (``left_out_pixels``, {sequence: pixels}), which
     ``warn`` reports once."""
     name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
     indices = range(len(dataset))
@@ -147,10 +169,14 @@ def evaluate(
         indices = tqdm(indices, desc=f"eval {method}", unit="pair")
     rows, has_occ, predicted_occ = [], [], []
     counts: dict[str, list[tuple[int, int]]] = {}
+    nonfinite: dict[str, int] = {}
     for i in indices:
         sample = dataset[i]
         flow, occ = _split_prediction(predict(sample), sample)
         rows.append(sequence_metrics(sample, flow, occ))
+        bad = nonfinite_gt_pixels(sample)
+        if bad and rows[-1].get("epe_all") is not None:  # a wholly invalid sequence is counted as a sequence
+            nonfinite[str(sample.sample_id)] = bad
         has_occ.append(sample.occ is not None)
         predicted_occ.append(occ is not None)
         pooled = outlier_counts(sample, flow)
@@ -166,11 +192,11 @@ def evaluate(
     for key, per_image in counts.items():
         mean[key] = pooled_percent(per_image)
     mean_over, left_out = coverage(rows, has_occ, predicted_occ)
-    message = coverage_warning(name, rows, mean_over, left_out, list(getattr(dataset, "missing_gt", [])))
+    message = coverage_warning(name, rows, mean_over, left_out, list(getattr(dataset, "missing_gt", [])), nonfinite)
     if message and warn is not None:
         warn(message)
     return {"dataset": name, "method": method, "sequences": rows, "mean": mean, "mean_over": mean_over,
-            "left_out": left_out}
+            "left_out": left_out, "left_out_pixels": nonfinite}
 
 
 def evaluate_method(spec: str, method: str, *, progress: bool = False) -> dict[str, Any]:

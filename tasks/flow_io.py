@@ -108,7 +108,7 @@ def _decode_png(path: str | os.PathLike, what: str) -> np.ndarray:
     except cv2.error:
         img = None
     if img is not None:
-        check_frame_size(path, *img.shape[:2], minimum=False)  # formats whose header is not parsed here
+        check_frame_size(path, *img.shape[:2], minimum=False)  # formats without a readable header
     if img is None:
         raise DataError(f"cannot decode {what} file {path}: not a readable image (corrupt or unsupported format)")
     return img
@@ -359,19 +359,44 @@ def _bmp_size(data: bytes) -> tuple[int, int] | None:
     return abs(height), width  # a negative height marks a top-down bitmap
 
 
+def _pillow_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) from the header of any format Pillow knows (TIFF, WebP, GIF, JPEG 2000, ...), or None.
+
+    ``Image.open`` parses the header only; Pillow's own decompression-bomb guard is lifted for the call, since the
+    caller compares the size with :func:`tasks.limits.max_pixels` itself."""
+    import io
+    import warnings
+
+    from PIL import Image
+
+    previous = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(io.BytesIO(data)) as img:
+                width, height = img.size
+    except Exception:  # noqa: BLE001 - not an image Pillow knows: the decoder decides
+        return None
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
+    return (int(height), int(width)) if width > 0 and height > 0 else None
+
+
 def _header_size(data: bytes) -> tuple[int, int] | None:
-    """(H, W) announced by the header of a PNG, JPEG, PGM/PPM or BMP file; None for other formats."""
+    """(H, W) announced by the header of a PNG, JPEG, PGM/PPM or BMP file (parsed here) or of another format
+    Pillow reads (TIFF, WebP, ...); None when no header can be read."""
     png = _png_header(data)
-    return png[:2] if png else _jpeg_size(data) or _pnm_size(data) or _bmp_size(data)
+    return png[:2] if png else _jpeg_size(data) or _pnm_size(data) or _bmp_size(data) or _pillow_size(data)
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(H, W) of an image from its header (PNG, JPEG, PGM/PPM, BMP; other formats are decoded), without reading
+    """(H, W) of an image from its header (PNG, JPEG, PGM/PPM, BMP, and TIFF/WebP/... through Pillow), without reading
     the pixels; DataError naming the file when it is missing or not an image."""
     data = _head(path, "image", 1 << 16)
     size = _header_size(data)
     if size is None or min(size) <= 0:
-        size = read_image(path).shape[:2]  # BMP, TIFF, or an unusual header: decode it (DataError if it is not)
+        size = read_image(path).shape[:2]  # a header past 64 KiB or unknown: decode it (DataError if not an image)
     return int(size[0]), int(size[1])
 
 

@@ -78,6 +78,24 @@ def test_a_stage_command_on_an_existing_run_directory_reads_its_config(tmp_path)
     assert driver.resolve_config(_stage_args("run", root)).preset == "demo"  # `run` takes its preset as given
 
 
+def test_a_stage_command_on_a_run_directory_in_an_object_store_reads_its_config():
+    """The same for a run directory given as a URI (mock:// stands for s3:// / gs://): its config.yaml is read
+    through the store; a damaged one is named, not replaced by the demo preset."""
+    import uuid
+
+    from tasks.storage import RunFS
+
+    root = f"mock://store-{uuid.uuid4().hex[:8]}/run"
+    tiny = load_config(preset="tiny")
+    RunDirectory.open(root, tiny)
+    cfg = driver.resolve_config(_stage_args("label", root, overrides=["labels.shard_size=3"]))
+    assert cfg.preset == "tiny" and cfg.labels.shard_size == 3 and cfg.teacher.steps == tiny.teacher.steps
+    assert driver.resolve_config(_stage_args("teachers", f"mock://store-{uuid.uuid4().hex[:8]}/new")).preset == "demo"
+    RunFS.open(root).write_text_atomic("config.yaml", "- a list, not sections\n")
+    with pytest.raises(ConfigError, match=r"config\.yaml of the run directory should hold a mapping"):
+        driver.resolve_config(_stage_args("student", root))
+
+
 def test_damaged_state_and_manifest_files_are_warned_about_by_name(tmp_path):
     stage = tmp_path / "stage"
     stage.mkdir()
@@ -156,6 +174,55 @@ def test_evaluation_counts_and_warns_once_about_left_out_sequences():
     assert over[0] == "over" and over[1] == "2/3" and over[2] == "1/3"
 
 
+def test_nan_ground_truth_pixels_inside_a_sequence_are_counted_and_warned_about():
+    h = w = 32
+    img = np.zeros((h, w, 3), np.float32)
+    flow = np.ones((h, w, 2), np.float32)
+    damaged = flow.copy()
+    damaged[0, :5, 0] = np.nan
+    damaged[1, 0, 1] = np.inf
+    holes = flow.copy()
+    holes[2, :7] = np.nan  # NaN only where the dataset marks its own holes: not damage
+    valid = np.ones((h, w), bool)
+    valid[2, :7] = False
+
+    class Partial(_Scenes):
+        def __init__(self):
+            self.samples = [FlowSample("damaged", "t", img, img, flow=damaged),
+                            FlowSample("holes", "t", img, img, flow=holes, valid=valid),
+                            FlowSample("all-nan", "t", img, img, flow=np.full((h, w, 2), np.nan, np.float32))]
+
+    warnings: list[str] = []
+    result = evaluate(Partial(), lambda s: np.zeros_like(s.flow), method="zero", warn=warnings.append)
+    assert result["left_out_pixels"] == {"damaged": 6}
+    # the damaged pixels are out of the mean: EPE of zero flow against |(1, 1)| on the 1018 others
+    assert result["sequences"][0]["epe_all"] == pytest.approx(np.sqrt(2.0))
+    assert len(warnings) == 1 and "6 pixels of 1 evaluated sequences" in warnings[0] and "damaged (6)" in warnings[0]
+    assert "all-nan" in warnings[0]  # the wholly invalid one is reported as a sequence, not as pixels
+    clean = evaluate(_Scenes(), lambda s: np.zeros_like(s.flow), method="zero")
+    assert clean["left_out_pixels"] == {}
+
+
+def test_tiff_frames_are_size_checked_from_their_header_before_decoding(tmp_path, monkeypatch):
+    from PIL import Image
+
+    from tasks import flow_io
+
+    path = tmp_path / "frame.tif"
+    Image.fromarray(np.zeros((64, 96, 3), np.uint8)).save(path, compression="tiff_deflate")
+    assert flow_io.image_size(path) == (64, 96)
+    monkeypatch.setenv(MAX_PIXELS_ENV, "4096")
+
+    def no_decode(*args, **kwargs):
+        raise AssertionError("decoded before the size check")
+
+    monkeypatch.setattr(flow_io.cv2, "imdecode", no_decode)
+    with pytest.raises(DataError, match=r"frame\.tif is 96×64 = 6,144 pixels, more than the limit of 4,096"):
+        flow_io.read_image(path)
+    with pytest.raises(DataError, match="more than the limit"):
+        check_frame_size(path, *flow_io.image_size(path))
+
+
 def test_progress_log_lines_are_printed_once_per_step(capsys):
     board = ProgressBoard(enabled=False)
     board.add("t0", total=10, desc="t0")
@@ -187,6 +254,33 @@ def test_picture_panels_get_a_border_white_on_white_stays_visible():
     strip = plain.shape[0] - 20
     assert plain[strip:].min() == 255 and framed[strip].max() < 255 and framed[-1].max() < 255
     assert framed[strip + 10, 15].min() == 255  # inside untouched
+
+
+def test_worker_lines_carry_no_colour_codes_when_the_output_is_redirected(monkeypatch):
+    import io
+    import sys
+
+    from ray._private import worker as ray_worker
+
+    from orchestrator.actors import plain_output
+
+    line = {"pid": "4242", "actor_name": "StudentActor", "ip": "127.0.0.1", "localhost": "127.0.0.1",
+            "lines": ["[student] step 10/20"]}
+    monkeypatch.delenv("RAY_COLOR_PREFIX", raising=False)
+    coloured = io.StringIO()
+    ray_worker.print_worker_logs(line, coloured)
+    assert "\x1b[" in coloured.getvalue()  # Ray's default, which the run must not keep in a log file
+
+    monkeypatch.setattr(sys, "stdout", io.StringIO())  # not a terminal
+    plain_output()
+    assert os.environ["RAY_COLOR_PREFIX"] == "0"
+    plain = io.StringIO()
+    ray_worker.print_worker_logs(line, plain)
+    assert plain.getvalue() == "(StudentActor pid=4242) [student] step 10/20\n"
+
+    monkeypatch.setenv("RAY_COLOR_PREFIX", "1")  # the user's choice wins
+    plain_output()
+    assert os.environ["RAY_COLOR_PREFIX"] == "1"
 
 
 def test_cluster_dashboard_binds_loopback():
