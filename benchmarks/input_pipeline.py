@@ -75,7 +75,7 @@ def samples_per_s_per_core(*, size: tuple[int, int], crop: tuple[int, int], rows
     import cv2
     import torch
 
-    from tasks.config import TransformConfig, load_config
+    from tasks.config import load_config
     from tasks.stages import ShardStream, StudentObjective
 
     path = Path(tempfile.mkdtemp(prefix="input-", dir=workdir)) / "part-0.parquet"

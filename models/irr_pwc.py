@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .blocks import LEAKY_SLOPE, ContextNetwork, DenseDecoder, FlowNet, conv, init_weights, scaled, upsample_flow
+from .blocks import LEAKY_SLOPE, ContextNetwork, DenseDecoder, FlowNet, conv, init_weights, scaled
 from .correlation import cost_volume, num_displacements
 from .pyramid import PYRAMID_CHANNELS, FeaturePyramid
 from .warp import warp

@@ -191,8 +191,12 @@ def _worker_loop(config: dict) -> None:
     threads = max(1, int(round(stage.num_cpus)))
     torch.set_num_threads(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
-    if stage.num_gpus > 0 and torch.cuda.is_available():
-        torch.cuda.set_device(ray.train.torch.get_device())  # 'cuda' = this worker's GPU
+    if stage.num_gpus > 0 and torch.cuda.is_available() and cfg.device != "cpu":
+        device = ray.train.torch.get_device()  # Ray Train's choice among the GPUs it shares with the node's workers
+        torch.cuda.set_device(device)
+        cfg.device = str(device)
+    else:
+        cfg.device = "cpu"  # a worker that asked Ray for no GPU never takes one (as actors.assigned_device)
     replicas = Replicas(rank=rank, size=size, wrap=_wrap_ddp, all_true=_all_true)
     report = {}
     if rank == 0:
@@ -211,7 +215,6 @@ def _worker_loop(config: dict) -> None:
 
 def _wrap_ddp(model):
     """The model as one DDP replica (its parameters already on this worker's device)."""
-    import torch
     from torch.nn.parallel import DistributedDataParallel
 
     device = next(model.parameters()).device

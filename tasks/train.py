@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from models import build_model
 from tasks import checkpoint as ckpt
-from tasks.batching import batch_loader, collate, default_loader_workers
+from tasks.batching import batch_loader, default_loader_workers
 from tasks.config import Config, OptimConfig, StageConfig
 from tasks.errors import CheckpointError, NumericalError
 from tasks.storage import split_location
