@@ -223,7 +223,10 @@ def _preset_demo() -> dict:
         "train_data": ["synthetic?split=train&n=200&size=64x96"],
         "eval_data": ["synthetic?split=test&n=40&size=64x96"],
         "model": {"width": 0.5},
-        "teacher": {"steps": 600, "batch_size": 4, "crop": [64, 96], "ckpt_every": 50, "log_every": 10,
+        # the ensemble is the last 5 checkpoints of each teacher: every 20 steps they span the last 13 % of a
+        # 600-step schedule (the paper's, near convergence, span a few %); every 50, a third of it, still improving
+        # (validation split: ensemble EPE 2.451 -> 2.365, student 2.400 -> 2.332 with 20)
+        "teacher": {"steps": 600, "batch_size": 4, "crop": [64, 96], "ckpt_every": 20, "log_every": 10,
                     "warmup_fraction": 0.4, "optim": {"lr": 5e-4}},
         "labels": {"shard_size": 25},
         "student": {"steps": 1000, "batch_size": 4, "crop": [56, 80], "ckpt_every": 50, "log_every": 10,
