@@ -164,17 +164,22 @@ def encode_png(image: np.ndarray, *, where: str = "image") -> bytes:
     return buf.tobytes()
 
 
-def decode_png_uint8(data: bytes, *, where: str = "image") -> np.ndarray:
-    """H×W×3 uint8 RGB of PNG bytes."""
+def _decode_bgr(data: bytes, where: str) -> np.ndarray:
+    """H×W×3 uint8 BGR (OpenCV's order) of PNG bytes; DataError when they are not a PNG."""
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if img is None:
         raise DataError(f"{where}: not a decodable PNG ({len(data or b'')} bytes); the shard is damaged, relabel it")
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return img
+
+
+def decode_png_uint8(data: bytes, *, where: str = "image") -> np.ndarray:
+    """H×W×3 uint8 RGB of PNG bytes."""
+    return cv2.cvtColor(_decode_bgr(data, where), cv2.COLOR_BGR2RGB)
 
 
 def decode_png(data: bytes, *, where: str = "image") -> np.ndarray:
-    """H×W×3 float32 RGB in [0, 1] of PNG bytes."""
-    return decode_png_uint8(data, where=where).astype(np.float32) / np.float32(255.0)
+    """H×W×3 float32 RGB in [0, 1] of PNG bytes (x / 255 in float32, one pass over the decoded pixels)."""
+    return np.divide(decode_png_uint8(data, where=where), np.float32(255.0), dtype=np.float32)
 
 
 # ---- writing -----------------------------------------------------------------------------------------------------
@@ -520,7 +525,9 @@ def shard_rows(table: pa.Table | str | os.PathLike, *, decode_images: bool = Tru
                     row[key if decode_images else f"{key}_png"] = (
                         decode_png(data, where=f"shard row {sample_id!r} {key}_png") if decode_images else data)
             for name, values in tensors.items():
-                row[name] = values[j] if values.dtype == bool else np.array(values[j], copy=True)
+                # decoded columns are fresh arrays (a row is a view of its batch); format 1's float32 columns are
+                # read-only views of Arrow's buffers, copied so that a row can be modified in place
+                row[name] = values[j] if values.flags.writeable else np.array(values[j], copy=True)
             yield row
 
 
