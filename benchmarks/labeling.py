@@ -34,12 +34,14 @@ def make_checkpoints(folder: str | Path, *, teachers: int, members_per_teacher: 
 
 
 def read_flow_column(path: str | Path, column: str) -> np.ndarray:
-    """A shard's tensor column as an N×… float ndarray in pixels, read with plain pyarrow (no project code): format 2
-    stores flows in 1/flow_scale px and spreads in 1/spread_scale px (the README's one-line decode)."""
+    """A shard's tensor column as an N×… float ndarray in pixels: formats 2 and 3 store flows in 1/flow_scale px
+    and spreads in 1/spread_scale px."""
     import pyarrow.parquet as pq
 
+    from tasks.shards import tensor_values
+
     table = pq.read_table(str(path))
-    values = table.column(column).combine_chunks().to_numpy_ndarray()
+    values = tensor_values(table, column)
     meta = table.schema.metadata or {}
     key = b"distillflow.flow_scale" if column.startswith("flow") else b"distillflow.spread_scale"
     if column.startswith("conf") or key not in meta:

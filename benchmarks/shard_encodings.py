@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
                     cells.append(f"{enc} n/a ({str(err)[:40]})")
             print(f"  {name:13s} {codec}{level or '':<3} " + "  ".join(cells))
     meta = {"ensemble_fingerprint": "0" * 64, "config_hash": "0", "alpha1": 0.01, "alpha2": 0.5, "members": []}
-    for version, frames in (("1", "embed"), ("2", "embed"), ("2", "reference")):
+    for version, frames in (("1", "embed"), ("2", "embed"), ("2", "reference"), ("3", "embed"), ("3", "reference")):
         path = f"/tmp/shard-encodings-{version}-{frames}.parquet"
         shards.write_shard(path, rows, metadata=dict(meta, frames=frames), version=version)
         sizes = shard_bytes_per_pixel(path)

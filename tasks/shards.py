@@ -1,7 +1,7 @@
-"""Parquet pseudo-label shards: one row per image pair, tensors as Arrow's canonical ``arrow.fixed_shape_tensor``.
+"""Parquet pseudo-label shards: one row per image pair, each tensor one byte blob per row (format 3).
 
-Format 2 (written since issue 13; DESIGN §2 "Parquet shard"). H, W are one size per shard (fixed-shape tensors need
-one shape per column); ``s = distillflow.flow_scale`` (64) and ``t = distillflow.spread_scale`` (16):
+Format 3 (written since issue 15; DESIGN §2 "Parquet shard"). H, W are one size per shard; ``s =
+distillflow.flow_scale`` (64) and ``t = distillflow.spread_scale`` (16):
 
 ================  ===========================================  ==================================================
 column            Arrow type                                   meaning (decoded)
@@ -13,31 +13,39 @@ height, width     int32                                        H, W
 img1_png          binary, null with ``frames: reference``      PNG (8-bit RGB) of I1
 img2_png          binary, null with ``frames: reference``      PNG (8-bit RGB) of I2
 img1/2_sha256     string                                       sha256 of the frame's H×W×3 uint8 RGB pixels
-flow_fw, flow_bw  fixed_shape_tensor(int16, [H, W, 2])         pseudo flow in 1/s px: (u, v) = value / s
-conf_fw, conf_bw  fixed_shape_tensor(uint8, [H, W])            confidence M = 1 − O of the fw-bw check, 0 or 1
-spread_fw/_bw     fixed_shape_tensor(uint8, [H, W])            ensemble spread in 1/t px, saturating at 255/t
+flow_fw, flow_bw  large_binary: H×W×2 int16, two byte planes   pseudo flow in 1/s px: (u, v) = value / s
+conf_fw, conf_bw  large_binary: H×W uint8                      confidence M = 1 − O of the fw-bw check, 0 or 1
+spread_fw/_bw     large_binary: H×W uint8                      ensemble spread in 1/t px, saturating at 255/t
 ================  ===========================================  ==================================================
+
+A blob holds the row-major values of its tensor, little-endian; a multi-byte tensor (the int16 flows) is stored
+as its byte planes, all low bytes then all high bytes (BYTE_STREAM_SPLIT by hand, which zstd compresses better).
+Decoding with NumPy alone: ``np.frombuffer(blob, np.uint8).reshape(2, -1).T.copy().view("<i2").reshape(H, W, 2)
+/ 64`` for a flow, ``np.frombuffer(blob, np.uint8).reshape(H, W)`` for a confidence. Blobs, not Arrow
+fixed-shape tensors (format 2), because Parquet decodes a fixed-size list value by value, with a repetition level
+each (0.54 s for 16 KITTI rows against 0.034 s as blobs: README, "Training input").
 
 Quantisation: ``q = rint(s·w)``, so an in-range flow round-trips within 1/(2s) px (1/128 px). A pixel whose u or v
 exceeds 32767/s px (512 px) is never wrapped: both components are clipped to the range and the pixel is marked
 unconfident (M = 0) in that direction; ``distillflow.flow_clipped`` counts those pixels (fw + bw) and
-``distillflow.spread_saturated`` the spread values clipped at 255. Encodings, chosen by measurement
-(docs/shard-format.md): zstd level 3, flows without dictionary in BYTE_STREAM_SPLIT, one row group per shard.
+``distillflow.spread_saturated`` the spread values clipped at 255. zstd level 3, one row group per shard, no
+min/max statistics for the blobs (docs/shard-format.md).
 
 Frames: ``distillflow.frames`` is ``embed`` (PNG bytes in the row; self-contained) or ``reference`` (no bytes: the
 reader opens ``source`` and reads pair ``sample_index``, and refuses a frame whose pixels' sha256 differs, naming it).
 
-Format 1 (older runs; still read, validated and reused): no sample_index / sha256 columns, flows and spreads as
-float32 pixels. :func:`shard_rows` decodes both to the same rows: images H×W×3 float32 [0, 1], flows H×W×2 float32
-pixels, confidences H×W bool, spreads H×W float32 pixels.
+Older formats (still read, validated and reused): format 2 has the same columns with the tensors as
+``arrow.fixed_shape_tensor`` (int16 / uint8, flows in BYTE_STREAM_SPLIT); format 1 has no sample_index / sha256
+columns and float32 flows and spreads. :func:`shard_rows` decodes all three to the same rows: images H×W×3 float32
+[0, 1], flows H×W×2 float32 pixels, confidences H×W bool, spreads H×W float32 pixels; :func:`tensor_values` gives a
+column's stored values in any format.
 
 Images given as float arrays are quantised to 8 bits (``round(255·x)``); PNG itself is lossless, so uint8
 images (or floats that are multiples of 1/255) round-trip exactly. Key-value metadata: ``distillflow.format``,
 ``distillflow.ensemble_fingerprint``, ``distillflow.config_hash``, ``distillflow.alpha1``, ``distillflow.alpha2``,
 ``distillflow.members`` (a JSON list of checkpoint names), plus any other ``distillflow.<key>`` the writer was
-given. Plain pyarrow decodes a column in one line, e.g.
-``pq.read_table(p).column("flow_fw").combine_chunks().to_numpy_ndarray() / 64`` (N×H×W×2 float pixels).
-Files carry Parquet page checksums, so a damaged data page is detected on read.
+given. Files carry Parquet page checksums, so a damaged data page is detected on read; a blob of the wrong length
+is a damaged shard.
 """
 
 from __future__ import annotations
@@ -55,9 +63,9 @@ import pyarrow.parquet as pq
 from tasks.errors import DataError
 from tasks.storage import RunFS, StorageNotFoundError, locate
 
-FORMAT_VERSION = "2"
-#: formats this code reads (format 1: runs labelled before format 2)
-READABLE_FORMATS = ("1", "2")
+FORMAT_VERSION = "3"
+#: formats this code reads (1 and 2: runs labelled before format 3)
+READABLE_FORMATS = ("1", "2", "3")
 META_PREFIX = "distillflow."
 REQUIRED_METADATA = ("ensemble_fingerprint", "config_hash", "alpha1", "alpha2", "members")
 #: format 2 grids: flow = int16 / FLOW_SCALE px (KITTI's 1/64 px), spread = uint8 / SPREAD_SCALE px (saturating)
@@ -67,9 +75,9 @@ FLOW_LIMIT = 32767  # |q| ≤ 32767 (−32768 unused, so the range is symmetric)
 FRAMES_MODES = ("embed", "reference")
 #: metadata the writer computes itself (given values are replaced)
 WRITER_METADATA = ("format", "flow_scale", "spread_scale", "flow_clipped", "spread_saturated")
-#: Parquet writer settings of format 2 (measured: docs/shard-format.md)
+#: Parquet writer settings of formats 2 and 3 (measured: docs/shard-format.md)
 COMPRESSION, COMPRESSION_LEVEL = "zstd", 3
-#: tensor columns of format 2: name -> (stored numpy dtype, trailing channel count or None for H×W)
+#: tensor columns of formats 2 and 3: name -> (stored numpy dtype, trailing channel count or None for H×W)
 TENSOR_COLUMNS = {
     "flow_fw": (np.int16, 2), "flow_bw": (np.int16, 2),
     "conf_fw": (np.uint8, None), "conf_bw": (np.uint8, None),
@@ -84,7 +92,9 @@ TENSOR_COLUMNS_V1 = {
 COLUMNS = ("sample_id", "source", "sample_index", "height", "width", "img1_png", "img2_png", "img1_sha256",
            "img2_sha256", *TENSOR_COLUMNS)
 COLUMNS_V1 = ("sample_id", "source", "height", "width", "img1_png", "img2_png", *TENSOR_COLUMNS_V1)
-_LAYOUT = {"1": (COLUMNS_V1, TENSOR_COLUMNS_V1), "2": (COLUMNS, TENSOR_COLUMNS)}
+_LAYOUT = {"1": (COLUMNS_V1, TENSOR_COLUMNS_V1), "2": (COLUMNS, TENSOR_COLUMNS), "3": (COLUMNS, TENSOR_COLUMNS)}
+#: formats whose tensors are one byte blob per row (large_binary), not Arrow fixed-shape tensors
+BLOB_FORMATS = ("3",)
 _FIELD_TYPES = {"sample_id": pa.string(), "source": pa.string(), "sample_index": pa.int32(), "height": pa.int32(),
                 "width": pa.int32(), "img1_png": pa.binary(), "img2_png": pa.binary(), "img1_sha256": pa.string(),
                 "img2_sha256": pa.string()}
@@ -95,12 +105,14 @@ def shard_schema(height: int, width: int, *, version: str = FORMAT_VERSION) -> p
     columns, tensors = _LAYOUT[version]
     fields = []
     for name in columns:
-        if name in tensors:
+        if name in tensors and version in BLOB_FORMATS:
+            fields.append(pa.field(name, pa.large_binary(), nullable=False))
+        elif name in tensors:
             dtype, channels = tensors[name]
             shape = (height, width, channels) if channels else (height, width)
             fields.append(pa.field(name, pa.fixed_shape_tensor(pa.from_numpy_dtype(dtype), shape), nullable=False))
-        else:  # format 2 frames by reference leave the PNG bytes null
-            fields.append(pa.field(name, _FIELD_TYPES[name], nullable=version == "2" and name.endswith("_png")))
+        else:  # frames by reference (formats 2 and 3) leave the PNG bytes null
+            fields.append(pa.field(name, _FIELD_TYPES[name], nullable=version != "1" and name.endswith("_png")))
     return pa.schema(fields)
 
 
@@ -283,8 +295,45 @@ def _tensor_array(values: list[np.ndarray]) -> pa.Array:
     return pa.FixedShapeTensorArray.from_numpy_ndarray(np.ascontiguousarray(np.stack(values)))
 
 
-def _format2_columns(prepared: list[dict], frames: str) -> tuple[dict[str, pa.Array], dict]:
-    """The format-2 columns (quantised, frames embedded or referenced) and the counts for the metadata."""
+def _blob(values: np.ndarray) -> bytes:
+    """A tensor as format 3 stores it: the little-endian bytes of its row-major values, multi-byte values split
+    into byte planes (all low bytes, then all high bytes: BYTE_STREAM_SPLIT by hand, which zstd compresses better)."""
+    values = np.ascontiguousarray(values, dtype=values.dtype.newbyteorder("<"))
+    if values.dtype.itemsize == 1:
+        return values.tobytes()
+    return np.ascontiguousarray(values.view(np.uint8).reshape(-1, values.dtype.itemsize).T).tobytes()
+
+
+def _blob_array(values: list[np.ndarray]) -> pa.Array:
+    """A format-3 tensor column: one large_binary blob per row."""
+    return pa.array([_blob(v) for v in values], pa.large_binary())
+
+
+def _unblob(column: pa.Array, name: str, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    """N×shape ndarray of a format-3 tensor column (no copy of single-byte values); DataError naming the column
+    when a row's blob has another length than ``shape`` needs."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    if column.type != pa.large_binary():
+        raise DataError(f"shard column {name} is {column.type}, expected large_binary (format 3)")
+    dtype = np.dtype(dtype).newbyteorder("<")
+    n, size = len(column), int(np.prod(shape)) * dtype.itemsize
+    offsets = np.frombuffer(column.buffers()[1], np.int64)[column.offset:column.offset + n + 1]
+    lengths = np.diff(offsets)
+    if n and (lengths != size).any():
+        bad = int(np.flatnonzero(lengths != size)[0])
+        raise DataError(f"shard column {name}, row {bad}: {int(lengths[bad])} bytes, expected {size} for "
+                        f"{'×'.join(map(str, shape))} {dtype.name}; the shard is damaged, relabel it")
+    data = np.frombuffer(column.buffers()[2], np.uint8)[offsets[0]:offsets[0] + n * size] if n else np.empty(0, np.uint8)
+    if dtype.itemsize == 1:
+        return data.view(dtype).reshape(n, *shape)
+    planes = data.reshape(n, dtype.itemsize, -1)
+    return np.ascontiguousarray(planes.transpose(0, 2, 1)).view(dtype).reshape(n, *shape)
+
+
+def _format2_columns(prepared: list[dict], frames: str, version: str = "2") -> tuple[dict[str, pa.Array], dict]:
+    """The columns of format 2 or 3 (quantised, frames embedded or referenced; tensors as Arrow fixed-shape tensors
+    or as byte blobs) and the counts for the metadata."""
     if frames == "reference":
         unknown = [r["sample_id"] for r in prepared if r["sample_index"] < 0]
         if unknown:
@@ -309,9 +358,10 @@ def _format2_columns(prepared: list[dict], frames: str) -> tuple[dict[str, pa.Ar
             cols[f"spread_{d}"].append(spread)
     h, w = prepared[0]["size"]
     cols["height"], cols["width"] = [h] * len(prepared), [w] * len(prepared)
-    arrays = {name: (_tensor_array(values) if name in TENSOR_COLUMNS else pa.array(values, _FIELD_TYPES[name]))
+    tensor_array = _blob_array if version in BLOB_FORMATS else _tensor_array
+    arrays = {name: (tensor_array(values) if name in TENSOR_COLUMNS else pa.array(values, _FIELD_TYPES[name]))
               for name, values in cols.items()}
-    computed = {"format": "2", "flow_scale": FLOW_SCALE, "spread_scale": SPREAD_SCALE, "frames": frames,
+    computed = {"format": version, "flow_scale": FLOW_SCALE, "spread_scale": SPREAD_SCALE, "frames": frames,
                 "flow_clipped": clipped, "spread_saturated": saturated}
     return arrays, computed
 
@@ -358,7 +408,14 @@ def write_shard(path: str | os.PathLike, rows: list[dict], *, metadata: dict, fs
         raise ValueError(f"a shard holds pairs of one size (fixed-shape tensor columns), got {listed}; "
                          f"group the pairs by size and write one shard per size")
     (height, width), = by_size
-    if version == "2":
+    if version in BLOB_FORMATS:
+        # measured (README, "Training input"): Parquet decodes fixed-size lists value by value, a blob in one copy
+        arrays, computed = _format2_columns(prepared, frames, version)
+        # no min/max statistics for the blobs (each page header would carry two whole tensors)
+        options = {"compression_level": COMPRESSION_LEVEL,
+                   "use_dictionary": ["sample_id", "source", "img1_sha256", "img2_sha256"],
+                   "write_statistics": ["sample_id", "source", "sample_index", "height", "width"]}
+    elif version == "2":
         arrays, computed = _format2_columns(prepared, frames)
         options = {"compression_level": COMPRESSION_LEVEL, "use_dictionary": ["spread_fw.list.element",
                    "spread_bw.list.element", "conf_fw.list.element", "conf_bw.list.element"],
@@ -486,9 +543,29 @@ class FrameReader:
         return frames[0], frames[1]
 
 
+def tensor_values(table: pa.Table, name: str) -> np.ndarray:
+    """N×H×W(×2) ndarray of a shard table's tensor column as stored (format 3/2: int16 flows in 1/flow_scale px,
+    uint8 spreads in 1/spread_scale px, uint8 confidences; format 1: float32), whatever the format's layout."""
+    meta = _decode_metadata(table.schema.metadata)
+    column = table.column(name)
+    if meta.get("format") not in BLOB_FORMATS:
+        return _tensor_ndarray(column.combine_chunks(), name)
+    height = table.column("height")[0].as_py() if table.num_rows else 0
+    width = table.column("width")[0].as_py() if table.num_rows else 0
+    dtype, channels = TENSOR_COLUMNS[name]
+    return _unblob(column, name, (height, width, channels) if channels else (height, width), dtype)
+
+
 def _decoded(table_or_batch, name: str, meta: dict) -> np.ndarray:
     """A tensor column decoded to what the student uses: flows/spreads float32 pixels, confidences bool."""
-    values = _tensor_ndarray(table_or_batch.column(name), name)
+    column = table_or_batch.column(name)
+    if meta.get("format") in BLOB_FORMATS:
+        height = table_or_batch.column("height")[0].as_py() if table_or_batch.num_rows else 0
+        width = table_or_batch.column("width")[0].as_py() if table_or_batch.num_rows else 0
+        dtype, channels = TENSOR_COLUMNS[name]
+        values = _unblob(column, name, (height, width, channels) if channels else (height, width), dtype)
+    else:
+        values = _tensor_ndarray(column, name)
     if name.startswith("conf"):
         return values.astype(bool)
     if values.dtype == np.float32:  # format 1
@@ -584,8 +661,16 @@ def validate_shard(path: str | os.PathLike, *, expected_sha256: str | None = Non
     if table.num_rows == 0:
         problems.append("no rows")
     elif set(_LAYOUT[layout][0]) <= set(table.schema.names):
-        problems += _schema_problems(table.schema, layout, table.column("height").to_pylist(),
-                                     table.column("width").to_pylist())
+        heights, widths = table.column("height").to_pylist(), table.column("width").to_pylist()
+        schema_problems = _schema_problems(table.schema, layout, heights, widths)
+        problems += schema_problems
+        if layout in BLOB_FORMATS and not schema_problems:
+            for name, (dtype, channels) in TENSOR_COLUMNS.items():
+                shape = (heights[0], widths[0], channels) if channels else (heights[0], widths[0])
+                try:
+                    _unblob(table.column(name), name, shape, dtype)
+                except DataError as err:
+                    problems.append(f"blob size mismatch: {err}")
     else:
         problems.append(f"schema mismatch: columns {table.schema.names}, expected {list(_LAYOUT[layout][0])}")
     return problems

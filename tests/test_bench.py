@@ -195,7 +195,7 @@ def test_quick_bench_exactness_and_targets(quick_report):
     b = quick_report["benchmarks"]
     assert b["cost_volume"]["max_abs_diff"]["value"] <= 1e-4
     assert b["cost_volume"]["grad_max_abs_diff"] <= 1e-4
-    # format 2: flows on the 1/64 px grid, so within 1/128 px of the float labels, read back with plain pyarrow
+    # formats 2 and 3: flows on the 1/64 px grid, so within 1/128 px of the float labels
     assert 0 <= b["labeling"]["flow_roundtrip_max_error"]["value"] <= 1 / 128
     assert 0 <= b["labeling"]["spread_roundtrip_max_error"] <= 1 / 32
     assert b["labeling"]["shard_vs_direct_max_abs_diff"] <= 1 / 128

@@ -325,7 +325,7 @@ else:
 def test_kill_in_the_middle_of_a_write_never_exposes_a_partial_file(tmp_path):
     """SIGKILL while a checkpoint's bytes, its sha256 sidecar, or a shard (over an older version) is half written:
     nothing corrupt appears under a final name, readers fall back to the previous state, and writing again works."""
-    from tasks.shards import read_shard, validate_shard
+    from tasks.shards import read_shard, tensor_values, validate_shard
 
     procs = {}
     for mode in ("ckpt-data", "ckpt-sidecar", "shard"):
@@ -369,7 +369,7 @@ def test_kill_in_the_middle_of_a_write_never_exposes_a_partial_file(tmp_path):
     shard = folder / "part-00000.parquet"
     assert hashlib.sha256(shard.read_bytes()).hexdigest() == v1["sha256"], "the previous shard was damaged"
     assert validate_shard(str(shard), expected_sha256=v1["sha256"]) == []
-    assert np.all(read_shard(str(shard)).column("flow_fw").combine_chunks().to_numpy_ndarray() / 64 == 1.0)
+    assert np.all(tensor_values(read_shard(str(shard)), "flow_fw") / 64 == 1.0)
     assert temp_files(folder), "the kill did not happen during the write"
     RunDirectory(tmp_path, tiny_config()).remove_stale_shards(folder, keep={shard.name})  # what a rerun does
     assert not temp_files(folder) and shard.exists()

@@ -45,7 +45,9 @@ def test_tiny_run_into_s3_and_rerun_recomputes_nothing(ray_session, s3_server):
     assert not [o for o in objects if "/.tmp-" in o or o.startswith(".tmp-")], "temp objects left in the bucket"
 
     table = pq.read_table(f"{bucket}/tiny/{shards[0]}", filesystem=s3)  # plain pyarrow, straight from S3
-    flow = table.column("flow_fw").combine_chunks().to_numpy_ndarray()
+    h, w = table.column("height")[0].as_py(), table.column("width")[0].as_py()
+    flow = np.stack([np.frombuffer(b, np.uint8).reshape(2, -1).T.copy().view("<i2").reshape(h, w, 2)
+                     for b in table.column("flow_fw").to_pylist()])  # format 3's documented decode
     assert flow.ndim == 4 and flow.shape[-1] == 2 and np.isfinite(flow).all()
 
     with s3.open_input_stream(f"{bucket}/tiny/report.json") as fh:

@@ -84,10 +84,12 @@ def test_shard_reads_with_plain_pyarrow(tiny_run):
         table = pq.read_table(tiny_run / "labels" / entry["name"])          # no project code involved
         meta = table.schema.metadata
         assert meta[b"distillflow.ensemble_fingerprint"].decode() == manifest["fingerprint"]
-        assert meta[b"distillflow.format"] == b"2" and meta[b"distillflow.flow_scale"] == b"64"
-        flow = table.column("flow_fw").combine_chunks().to_numpy_ndarray() / 64   # int16 at 1/64 px → pixels
-        conf = table.column("conf_fw").combine_chunks().to_numpy_ndarray()
+        assert meta[b"distillflow.format"] == b"3" and meta[b"distillflow.flow_scale"] == b"64"
         h, w = table.column("height")[0].as_py(), table.column("width")[0].as_py()
+        # format 3 (docs/shard-format.md): a blob per row; int16 flows in two byte planes, at 1/64 px
+        flow = np.stack([np.frombuffer(b, np.uint8).reshape(2, -1).T.copy().view("<i2").reshape(h, w, 2)
+                         for b in table.column("flow_fw").to_pylist()]) / 64
+        conf = np.stack([np.frombuffer(b, np.uint8).reshape(h, w) for b in table.column("conf_fw").to_pylist()])
         assert flow.shape == (table.num_rows, h, w, 2) and flow.dtype == np.float64
         assert conf.shape == (table.num_rows, h, w) and set(np.unique(conf)) <= {0, 1}
         assert np.isfinite(flow).all()
@@ -106,9 +108,9 @@ def test_ray_data_reads_the_runs_labels_as_pyarrow_does(tiny_run):
     table = pq.read_table(sorted(map(str, labels.glob("part-*.parquet"))))   # plain pyarrow, every shard
     ids = table.column("sample_id").to_pylist()
     for name in ("flow_fw", "flow_bw", "conf_fw", "conf_bw", "spread_fw", "spread_bw"):
-        want = table.column(name).combine_chunks().to_numpy_ndarray()
-        got = np.stack([by_id[i][name] for i in ids])
-        assert got.dtype == want.dtype and np.array_equal(got, want), name
+        want = table.column(name).to_pylist()  # format 3: one blob of bytes per row
+        got = [bytes(by_id[i][name]) for i in ids]
+        assert got == want, name
     assert [by_id[i]["img1_png"] for i in ids] == table.column("img1_png").to_pylist()
 
 
@@ -126,8 +128,8 @@ def _to_format_1(run_dir: Path) -> None:
     manifest_path.write_text(json.dumps(manifest))
 
 
-def test_format_1_run_keeps_working_and_label_force_rewrites_it_in_format_2(tiny_run, tmp_path):
-    from tasks.shards import shard_metadata, shard_rows
+def test_format_1_run_keeps_working_and_label_force_rewrites_it_in_the_current_format(tiny_run, tmp_path):
+    from tasks.shards import FORMAT_VERSION, shard_metadata, shard_rows
 
     run_dir = tmp_path / "run"
     shutil.copytree(tiny_run, run_dir)
@@ -140,7 +142,7 @@ def test_format_1_run_keeps_working_and_label_force_rewrites_it_in_format_2(tiny
     assert report["recomputed"] == [] and report["stages"]["labels"]["computed"] == 0
     assert _snapshot(run_dir) == before and all(shard_metadata(p)["format"] == "1" for p in shards)
     assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force"]) == 0
-    assert all(shard_metadata(p)["format"] == "2" for p in shards)
+    assert all(shard_metadata(p)["format"] == FORMAT_VERSION == "3" for p in shards)
     new_rows = [r for p in shards for r in shard_rows(p)]        # relabelled by the same ensemble: same labels
     assert [r["sample_id"] for r in new_rows] == [r["sample_id"] for r in old_rows]
     for a, b in zip(old_rows, new_rows):

@@ -116,7 +116,7 @@ def test_format_1_shards_still_read_and_validate(tmp_path):
     assert shards.validate_shard(path, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
     assert shards.validate_shard(path, expected_frames="embed") == []  # format 1 embeds its frames
     problems = shards.validate_shard(path, formats=(shards.FORMAT_VERSION,))  # what `label --force` asks
-    assert problems == ["format mismatch: distillflow.format is '1', expected '2'"]
+    assert problems == ["format mismatch: distillflow.format is '1', expected '3'"]
     back = list(shards.shard_rows(path))  # format 1 decodes to the very same kind of rows, exactly
     for src, got in zip(rows, back):
         for key in ("flow_fw", "flow_bw", "spread_fw", "spread_bw"):
@@ -124,10 +124,64 @@ def test_format_1_shards_still_read_and_validate(tmp_path):
         assert got["conf_fw"].dtype == bool and np.array_equal(got["img2"], src["img2"])
 
 
-def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
+def test_plain_pyarrow_reads_format_3_blobs_and_metadata(tmp_path):
+    """Format 3: each tensor one large_binary value per row, multi-byte values in byte planes; decodable with
+    NumPy alone as docs/shard-format.md says."""
     rows = _rows(2)
     path = str(tmp_path / "part-1.parquet")
     shards.write_shard(path, rows, metadata=META)
+    table = pq.read_table(path)  # no project code involved
+    assert table.schema.names == list(shards.COLUMNS)
+    assert table.schema.field("flow_fw").type == pa.large_binary()
+    h, w = table.column("height")[1].as_py(), table.column("width")[1].as_py()
+    blob = table.column("flow_fw")[1].as_py()
+    assert len(blob) == h * w * 2 * 2
+    flow = np.frombuffer(blob, np.uint8).reshape(2, -1).T.copy().view("<i2").reshape(h, w, 2) / 64
+    assert np.abs(flow - rows[1]["flow_fw"]).max() <= 1 / 128
+    spread = np.frombuffer(table.column("spread_fw")[0].as_py(), np.uint8).reshape(h, w) / 16
+    assert np.abs(spread - rows[0]["spread_fw"]).max() <= 1 / 32
+    conf = np.frombuffer(table.column("conf_bw")[0].as_py(), np.uint8).reshape(h, w)
+    assert np.array_equal(conf, rows[0]["conf_bw"])
+    png = table.column("img1_png")[0].as_py()
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), rows[0]["img1"])
+    assert pq.read_metadata(path).metadata[b"distillflow.format"] == b"3"
+    assert shards.shard_metadata(path)["format"] == "3"
+
+
+def test_format_2_shards_still_read_and_validate_to_the_same_rows(tmp_path):
+    rows = _rows(3)
+    new, old = tmp_path / "new.parquet", tmp_path / "old.parquet"
+    shards.write_shard(new, rows, metadata=META)
+    info = shards.write_shard(old, rows, metadata=META, version="2")
+    assert shards.validate_shard(old, expected_sha256=info["sha256"], expected_fingerprint=FINGERPRINT) == []
+    assert shards.validate_shard(old, formats=(shards.FORMAT_VERSION,)) == [
+        "format mismatch: distillflow.format is '2', expected '3'"]
+    for a, b in zip(shards.shard_rows(new), shards.shard_rows(old)):
+        assert a.keys() == b.keys()
+        for key in ("flow_fw", "flow_bw", "spread_fw", "spread_bw", "conf_fw", "conf_bw", "img1", "img2"):
+            assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+
+
+def test_a_format_3_blob_of_the_wrong_length_is_a_damaged_shard(tmp_path):
+    rows = _rows(2)
+    path = tmp_path / "part-0.parquet"
+    shards.write_shard(path, rows, metadata=META)
+    table = pq.read_table(path)
+    blobs = table.column("spread_bw").to_pylist()
+    blobs[1] = blobs[1][:-3]
+    bad = table.set_column(table.schema.get_field_index("spread_bw"), table.schema.field("spread_bw"),
+                           pa.array(blobs, pa.large_binary()))
+    pq.write_table(bad, path)
+    problems = shards.validate_shard(path)
+    assert len(problems) == 1 and "spread_bw, row 1" in problems[0] and "damaged" in problems[0], problems
+    with pytest.raises(DataError, match=r"spread_bw, row 1: \d+ bytes, expected"):
+        list(shards.shard_rows(path))
+
+
+def test_plain_pyarrow_reads_format_2_tensors_and_metadata(tmp_path):
+    rows = _rows(2)
+    path = str(tmp_path / "part-1.parquet")
+    shards.write_shard(path, rows, metadata=META, version="2")
     table = pq.read_table(path)  # no project code involved
     assert table.schema.names == list(shards.COLUMNS)
     col = table.column("flow_fw").combine_chunks()
@@ -156,7 +210,8 @@ def test_plain_pyarrow_reads_tensors_and_metadata(tmp_path):
     assert meta[b"distillflow.members"] == b'["t0/ckpt-00000100.pt", "t1/ckpt-00000100.pt"]'
     # metadata given already prefixed and string-encoded (as it is stored) gives the same file metadata
     prefixed = {"distillflow." + k: (json.dumps(v) if k == "members" else str(v)) for k, v in META.items()}
-    shards.write_shard(tmp_path / "same.parquet", rows, metadata=dict(prefixed, **{"distillflow.format": "9"}))
+    shards.write_shard(tmp_path / "same.parquet", rows, metadata=dict(prefixed, **{"distillflow.format": "9"}),
+                       version="2")
     assert pq.read_metadata(tmp_path / "same.parquet").metadata == pq.read_metadata(path).metadata
     typed = shards.shard_metadata(path)
     assert typed == {"format": "2", "ensemble_fingerprint": FINGERPRINT, "config_hash": "c0ffee", "alpha1": 0.01,
@@ -202,7 +257,7 @@ def test_damaged_data_page_detected_without_sha(tmp_path):
     shards.write_shard(path, _rows(2), metadata=META)
     meta = pq.read_metadata(path)
     names = [meta.row_group(0).column(c).path_in_schema for c in range(meta.num_columns)]
-    chunk = meta.row_group(0).column(names.index("flow_fw.list.element"))
+    chunk = meta.row_group(0).column(names.index("flow_fw"))
     data = bytearray(path.read_bytes())
     data[chunk.data_page_offset + chunk.total_compressed_size // 2] ^= 0xFF
     path.write_bytes(bytes(data))
