@@ -318,13 +318,15 @@ def _unblob(column: pa.Array, name: str, shape: tuple[int, ...], dtype: np.dtype
         raise DataError(f"shard column {name} is {column.type}, expected large_binary (format 3)")
     dtype = np.dtype(dtype).newbyteorder("<")
     n, size = len(column), int(np.prod(shape)) * dtype.itemsize
+    if n == 0:
+        return np.empty((0, *shape), dtype)
     offsets = np.frombuffer(column.buffers()[1], np.int64)[column.offset:column.offset + n + 1]
     lengths = np.diff(offsets)
-    if n and (lengths != size).any():
+    if (lengths != size).any():
         bad = int(np.flatnonzero(lengths != size)[0])
         raise DataError(f"shard column {name}, row {bad}: {int(lengths[bad])} bytes, expected {size} for "
                         f"{'×'.join(map(str, shape))} {dtype.name}; the shard is damaged, relabel it")
-    data = np.frombuffer(column.buffers()[2], np.uint8)[offsets[0]:offsets[0] + n * size] if n else np.empty(0, np.uint8)
+    data = np.frombuffer(column.buffers()[2], np.uint8)[offsets[0]:offsets[0] + n * size]
     if dtype.itemsize == 1:
         return data.view(dtype).reshape(n, *shape)
     planes = data.reshape(n, dtype.itemsize, -1)
