@@ -252,10 +252,10 @@ def _preset_paper() -> dict:
                     "warmup_fraction": 0.25, "max_occluded": 1.0, "num_gpus": 1.0, "num_cpus": 4.0,
                     "augment": kitti_augment, "optim": dict(_PAPER_OPTIM)},
         "labels": {"shard_size": 64, "max_in_flight": 8, "num_gpus": 0.5},
-        # loader workers = num_cpus − 1 (auto on a GPU); batch 4 ÷ (~9 samples/s per core at 320×896 × ~0.1 s
-        # a GPU step) ≈ 5 workers, plus slack (README, "The rule for loader_workers")
+        # loader workers = num_cpus − 1 (auto on a GPU); batch 4 ÷ (~10 samples/s per core at 320×896 × ~0.1 s
+        # a GPU step) = 4 workers, plus one for slack (README, "The rule for loader_workers")
         "student": {"steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
-                    "num_gpus": 1.0, "num_cpus": 7.0, "optim": dict(_PAPER_OPTIM)},
+                    "num_gpus": 1.0, "num_cpus": 6.0, "optim": dict(_PAPER_OPTIM)},
         "finetune": {"data": ["kitti2015:/data/kitti2015", "kitti2012:/data/kitti2012"], "steps": 1000000,
                      "semi_steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000,
                      "log_every": 100, "num_gpus": 1.0, "num_cpus": 4.0, "augment": kitti_augment,
