@@ -137,14 +137,16 @@ class PairEntry:
     invalid: Path | None = None  # Sintel invalid mask (255 = invalid)
 
 
-def _read_gt_flow(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """GT flow and its valid mask from .flo / KITTI .png / .pfm; unknown values are zeroed and marked invalid."""
+def _read_gt_flow(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
+    """GT flow, its valid mask and the number of NaN/Inf pixels from .flo / KITTI .png / .pfm; unknown values
+    (Middlebury's > 1e9 marker, NaN, Inf) are zeroed and marked invalid."""
     suffix = path.suffix.lower()
     if suffix == ".png":
-        return read_kitti_flow(path)
+        return (*read_kitti_flow(path), 0)
     flow = read_flo(path) if suffix == ".flo" else read_pfm(path)[..., :2]
     valid = known_flow(flow)
-    return np.where(valid[..., None], flow, 0.0).astype(np.float32), valid
+    nonfinite = int((~np.isfinite(flow)).any(axis=-1).sum())
+    return np.where(valid[..., None], flow, 0.0).astype(np.float32), valid, nonfinite
 
 
 def _check_size(expected: tuple[int, int], got: tuple[int, int], path: Path, ref: Path) -> None:
@@ -165,7 +167,7 @@ def load_pair(entry: PairEntry, source: str) -> FlowSample:
     sample = FlowSample(entry.sample_id, source, img1, img2)
     if entry.flow is None:
         return sample
-    flow, valid = _read_gt_flow(entry.flow)
+    flow, valid, sample.nonfinite_gt = _read_gt_flow(entry.flow)
     _check_size(size, flow.shape[:2], entry.flow, entry.img1)
     occ = None
     if entry.flow_noc is not None:

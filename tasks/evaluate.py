@@ -66,17 +66,18 @@ def outlier_counts(sample: FlowSample, flow: np.ndarray) -> tuple[str, tuple[int
 
 
 def nonfinite_gt_pixels(sample: FlowSample) -> int:
-    """How many pixels of ``sample`` the metrics leave out because their ground truth is NaN or Inf (pixels the
-    dataset itself marks invalid are not counted: those are the benchmark's own holes, not damage)."""
+    """How many pixels of ``sample`` the metrics leave out because their ground truth is NaN or Inf: those its
+    file held (counted by the reader, which marks them invalid) and those still in its arrays where it calls them
+    valid. The benchmark's own holes (a mask, Middlebury's unknown marker, a stereo GT's NaN) are not counted."""
     gt = sample.disparity if sample.disparity is not None else sample.flow
     if gt is None:
-        return 0
+        return int(sample.nonfinite_gt)
     bad = ~np.isfinite(gt)
     if bad.ndim == 3:
         bad = bad.any(axis=-1)
     if sample.valid is not None:
         bad &= np.asarray(sample.valid, dtype=bool)
-    return int(bad.sum())
+    return int(sample.nonfinite_gt) + int(bad.sum())
 
 
 def require_labelled(dataset: FlowDataset) -> FlowDataset:

@@ -26,6 +26,9 @@ class FlowSample:
     flow_bw: np.ndarray | None = None
     occ_bw: np.ndarray | None = None
     disparity: np.ndarray | None = None
+    #: pixels whose ground-truth file held NaN/Inf (the reader zeroed them and marked them invalid; evaluation
+    #: counts them as left out, apart from the format's own unknown marker)
+    nonfinite_gt: int = 0
 
     @property
     def height(self) -> int:

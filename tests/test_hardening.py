@@ -203,6 +203,35 @@ def test_nan_ground_truth_pixels_inside_a_sequence_are_counted_and_warned_about(
     assert clean["left_out_pixels"] == {}
 
 
+def test_nan_pixels_of_a_flo_file_are_counted_through_the_dataset_reader(tmp_path):
+    """The reader zeroes a .flo's NaN/Inf values and marks them invalid; evaluation still counts and names them
+    (Middlebury's own unknown marker, > 1e9, is not counted)."""
+    from tasks.datasets import PairEntry, load_pair
+    from tasks.flow_io import write_flo
+    from tasks.shards import encode_png
+
+    h, w = 40, 48
+    for name in ("f1.png", "f2.png"):
+        (tmp_path / name).write_bytes(encode_png(np.full((h, w, 3), 128, np.uint8)))
+    flow = np.ones((h, w, 2), np.float32)
+    flow[0, :4] = np.nan
+    flow[1, 0, 1] = np.inf
+    flow[2, :9] = 1e10  # Middlebury's "unknown": the benchmark's hole
+    write_flo(tmp_path / "gt.flo", flow)
+    sample = load_pair(PairEntry("scene/frame10", tmp_path / "f1.png", tmp_path / "f2.png", flow=tmp_path / "gt.flo"),
+                       "middlebury:x")
+    assert sample.nonfinite_gt == 5 and not sample.valid[0, :4].any() and np.isfinite(sample.flow).all()
+
+    class One(_Scenes):
+        def __init__(self):
+            self.samples = [sample]
+
+    warnings: list[str] = []
+    result = evaluate(One(), lambda s: np.zeros_like(s.flow), method="zero", warn=warnings.append)
+    assert result["left_out_pixels"] == {"scene/frame10": 5}
+    assert len(warnings) == 1 and "scene/frame10 (5)" in warnings[0]
+
+
 def test_tiff_frames_are_size_checked_from_their_header_before_decoding(tmp_path, monkeypatch):
     from PIL import Image
 
