@@ -545,29 +545,29 @@ class FrameReader:
         return frames[0], frames[1]
 
 
-def tensor_values(table: pa.Table, name: str) -> np.ndarray:
-    """N×H×W(×2) ndarray of a shard table's tensor column as stored (format 3/2: int16 flows in 1/flow_scale px,
-    uint8 spreads in 1/spread_scale px, uint8 confidences; format 1: float32), whatever the format's layout."""
-    meta = _decode_metadata(table.schema.metadata)
-    column = table.column(name)
+def _stored(table_or_batch, name: str, meta: dict) -> np.ndarray:
+    """N×H×W(×2) values of a tensor column as stored, in any format's layout."""
+    column = table_or_batch.column(name)
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
     if meta.get("format") not in BLOB_FORMATS:
-        return _tensor_ndarray(column.combine_chunks(), name)
-    height = table.column("height")[0].as_py() if table.num_rows else 0
-    width = table.column("width")[0].as_py() if table.num_rows else 0
+        return _tensor_ndarray(column, name)
+    rows = table_or_batch.num_rows
+    height = table_or_batch.column("height")[0].as_py() if rows else 0
+    width = table_or_batch.column("width")[0].as_py() if rows else 0
     dtype, channels = TENSOR_COLUMNS[name]
     return _unblob(column, name, (height, width, channels) if channels else (height, width), dtype)
 
 
+def tensor_values(table: pa.Table, name: str) -> np.ndarray:
+    """N×H×W(×2) ndarray of a shard table's tensor column as stored (format 3/2: int16 flows in 1/flow_scale px,
+    uint8 spreads in 1/spread_scale px, uint8 confidences; format 1: float32), whatever the format's layout."""
+    return _stored(table, name, _decode_metadata(table.schema.metadata))
+
+
 def _decoded(table_or_batch, name: str, meta: dict) -> np.ndarray:
     """A tensor column decoded to what the student uses: flows/spreads float32 pixels, confidences bool."""
-    column = table_or_batch.column(name)
-    if meta.get("format") in BLOB_FORMATS:
-        height = table_or_batch.column("height")[0].as_py() if table_or_batch.num_rows else 0
-        width = table_or_batch.column("width")[0].as_py() if table_or_batch.num_rows else 0
-        dtype, channels = TENSOR_COLUMNS[name]
-        values = _unblob(column, name, (height, width, channels) if channels else (height, width), dtype)
-    else:
-        values = _tensor_ndarray(column, name)
+    values = _stored(table_or_batch, name, meta)
     if name.startswith("conf"):
         return values.astype(bool)
     if values.dtype == np.float32:  # format 1
