@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 import threading
 from dataclasses import asdict
 
@@ -42,8 +43,6 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
 def plain_output() -> None:
     """No ANSI colour codes around the ``(StudentActor pid=…)`` prefixes Ray puts on workers' lines when the
     driver's output is not a terminal (a log file, a pipe, ``ray job logs``); a user's RAY_COLOR_PREFIX wins."""
-    import sys
-
     if not (getattr(sys.stdout, "isatty", lambda: False)() and getattr(sys.stderr, "isatty", lambda: False)()):
         os.environ.setdefault("RAY_COLOR_PREFIX", "0")
 

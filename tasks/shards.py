@@ -100,6 +100,11 @@ _FIELD_TYPES = {"sample_id": pa.string(), "source": pa.string(), "sample_index":
                 "img2_sha256": pa.string()}
 
 
+def _tensor_shape(height: int, width: int, channels: int | None) -> tuple[int, ...]:
+    """(H, W, C) of a tensor column with channels, (H, W) of one without."""
+    return (height, width, channels) if channels else (height, width)
+
+
 def shard_schema(height: int, width: int, *, version: str = FORMAT_VERSION) -> pa.Schema:
     """The Arrow schema of a shard of H×W pairs in format ``version`` (no metadata)."""
     columns, tensors = _LAYOUT[version]
@@ -109,7 +114,7 @@ def shard_schema(height: int, width: int, *, version: str = FORMAT_VERSION) -> p
             fields.append(pa.field(name, pa.large_binary(), nullable=False))
         elif name in tensors:
             dtype, channels = tensors[name]
-            shape = (height, width, channels) if channels else (height, width)
+            shape = _tensor_shape(height, width, channels)
             fields.append(pa.field(name, pa.fixed_shape_tensor(pa.from_numpy_dtype(dtype), shape), nullable=False))
         else:  # frames by reference (formats 2 and 3) leave the PNG bytes null
             fields.append(pa.field(name, _FIELD_TYPES[name], nullable=version != "1" and name.endswith("_png")))
@@ -312,8 +317,6 @@ def _blob_array(values: list[np.ndarray]) -> pa.Array:
 def _unblob(column: pa.Array, name: str, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """N×shape ndarray of a format-3 tensor column (no copy of single-byte values); DataError naming the column
     when a row's blob has another length than ``shape`` needs."""
-    if isinstance(column, pa.ChunkedArray):
-        column = column.combine_chunks()
     if column.type != pa.large_binary():
         raise DataError(f"shard column {name} is {column.type}, expected large_binary (format 3)")
     dtype = np.dtype(dtype).newbyteorder("<")
@@ -333,7 +336,8 @@ def _unblob(column: pa.Array, name: str, shape: tuple[int, ...], dtype: np.dtype
     return np.ascontiguousarray(planes.transpose(0, 2, 1)).view(dtype).reshape(n, *shape)
 
 
-def _format2_columns(prepared: list[dict], frames: str, version: str = "2") -> tuple[dict[str, pa.Array], dict]:
+def _quantised_columns(prepared: list[dict], frames: str,
+                       version: str = "2") -> tuple[dict[str, pa.Array], dict]:
     """The columns of format 2 or 3 (quantised, frames embedded or referenced; tensors as Arrow fixed-shape tensors
     or as byte blobs) and the counts for the metadata."""
     if frames == "reference":
@@ -412,13 +416,13 @@ def write_shard(path: str | os.PathLike, rows: list[dict], *, metadata: dict, fs
     (height, width), = by_size
     if version in BLOB_FORMATS:
         # measured (README, "Training input"): Parquet decodes fixed-size lists value by value, a blob in one copy
-        arrays, computed = _format2_columns(prepared, frames, version)
+        arrays, computed = _quantised_columns(prepared, frames, version)
         # no min/max statistics for the blobs (each page header would carry two whole tensors)
         options = {"compression_level": COMPRESSION_LEVEL,
                    "use_dictionary": ["sample_id", "source", "img1_sha256", "img2_sha256"],
                    "write_statistics": ["sample_id", "source", "sample_index", "height", "width"]}
     elif version == "2":
-        arrays, computed = _format2_columns(prepared, frames)
+        arrays, computed = _quantised_columns(prepared, frames)
         options = {"compression_level": COMPRESSION_LEVEL, "use_dictionary": ["spread_fw.list.element",
                    "spread_bw.list.element", "conf_fw.list.element", "conf_bw.list.element"],
                    "use_byte_stream_split": ["flow_fw.list.element", "flow_bw.list.element"]}
@@ -556,7 +560,7 @@ def _stored(table_or_batch, name: str, meta: dict) -> np.ndarray:
     height = table_or_batch.column("height")[0].as_py() if rows else 0
     width = table_or_batch.column("width")[0].as_py() if rows else 0
     dtype, channels = TENSOR_COLUMNS[name]
-    return _unblob(column, name, (height, width, channels) if channels else (height, width), dtype)
+    return _unblob(column, name, _tensor_shape(height, width, channels), dtype)
 
 
 def tensor_values(table: pa.Table, name: str) -> np.ndarray:
@@ -667,10 +671,9 @@ def validate_shard(path: str | os.PathLike, *, expected_sha256: str | None = Non
         schema_problems = _schema_problems(table.schema, layout, heights, widths)
         problems += schema_problems
         if layout in BLOB_FORMATS and not schema_problems:
-            for name, (dtype, channels) in TENSOR_COLUMNS.items():
-                shape = (heights[0], widths[0], channels) if channels else (heights[0], widths[0])
+            for name in TENSOR_COLUMNS:
                 try:
-                    _unblob(table.column(name), name, shape, dtype)
+                    _stored(table, name, {"format": layout})
                 except DataError as err:
                     problems.append(f"blob size mismatch: {err}")
     else:
