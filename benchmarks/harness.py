@@ -33,6 +33,8 @@ TARGETS: dict[tuple[str, str], tuple[str, float]] = {
     # 2 data-parallel workers take at most 0.6× the time of 1 per global step (≥ 83 % scaling efficiency)
     ("ddp", "step_ratio"): ("<=", 0.6),
     ("student_input", "samples_per_s_per_core"): (">=", 10.0),
+    # the real-scene run's student step within 10 % of the same step on pre-cropped rows
+    ("student_input", "step_vs_precropped"): ("<=", 1.10),
     ("teacher_input", "wait_fraction"): ("<=", 0.05),
     ("scale", "label_s_per_pair_ratio"): ("<=", 1.25),
     ("scale", "student_step_ratio"): ("<=", 1.25),
@@ -101,6 +103,14 @@ class BenchSettings:
     input_kitti_crop: tuple[int, int] = (320, 896)
     input_real_size: tuple[int, int] = (480, 640)
     input_rows: int = 8
+    # student_input.step_vs_precropped: the real-scene run's student (batch 2, 160×224 crops) on rows of
+    # input_real_size (in shards of precrop_shard_rows, as labels.shard_size) against the same rows centre-cropped
+    # to the crop, precrop_steps steps a run
+    precrop_rows: int = 16
+    precrop_shard_rows: int = 4
+    precrop_crop: tuple[int, int] = (160, 224)
+    precrop_batch: int = 2
+    precrop_steps: int = 24
 
 
 def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
@@ -115,6 +125,7 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
             label_teachers=2, label_members_per_teacher=2, label_width=0.25, label_size=(64, 96), label_pairs=4,
             teacher_steps=4, ray_repeats=1,
             student_steps=4, student_batch=2, student_crop=(56, 80), input_rows=4,
+            precrop_rows=4, precrop_shard_rows=2, precrop_crop=(56, 80), precrop_steps=5,
             ddp_steps=4, ddp_batch=2, ddp_repeats=1,
             scale_pairs=2, scale_size=(48, 64), scale_shard_size=2, scale_width=0.25, scale_student_steps=4)
     return BenchSettings(

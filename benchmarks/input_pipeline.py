@@ -47,11 +47,32 @@ def input_rows(*, size: tuple[int, int], rows: int, seed: int) -> list[dict]:
     return out
 
 
-def write_input_shard(path: str | Path, *, size: tuple[int, int], rows: int, seed: int = 0) -> dict:
-    """A pseudo-label shard of ``rows`` synthetic rows of ``size`` (write_shard's answer: path, sha256, …)."""
+def centre_crop_rows(rows: list[dict], crop: tuple[int, int]) -> list[dict]:
+    """The rows with every H×W(×C) array cut to its centre ``crop`` (what a student of that crop sees at most)."""
+    ch, cw = crop
+    out = []
+    for row in rows:
+        cut = {}
+        for key, value in row.items():
+            if isinstance(value, np.ndarray) and value.ndim >= 2:
+                y, x = (value.shape[0] - ch) // 2, (value.shape[1] - cw) // 2
+                if y < 0 or x < 0:
+                    raise ValueError(f"row {row.get('sample_id')!r}: {key} of shape {value.shape} is smaller than "
+                                     f"the crop {crop}")
+                value = np.ascontiguousarray(value[y:y + ch, x:x + cw])
+            cut[key] = value
+        out.append(cut)
+    return out
+
+
+def write_input_shard(path: str | Path, *, size: tuple[int, int], rows: int, seed: int = 0,
+                      crop: tuple[int, int] | None = None) -> dict:
+    """A pseudo-label shard of ``rows`` synthetic rows of ``size``, centre-cropped to ``crop`` if given
+    (write_shard's answer: path, sha256, …)."""
     from tasks.shards import write_shard
 
-    return write_shard(str(path), input_rows(size=size, rows=rows, seed=seed), metadata=_META)
+    made = input_rows(size=size, rows=rows, seed=seed)
+    return write_shard(str(path), made if crop is None else centre_crop_rows(made, crop), metadata=_META)
 
 
 def write_input_frames(folder: str | Path, *, size: tuple[int, int], frames: int, seed: int = 0) -> str:
@@ -112,15 +133,21 @@ def wait_fraction(result) -> float:
 
 
 def student_run(label_config, *, shards: Sequence[str], sha256: Sequence[str] | None, init_checkpoint: str,
-                steps: int, batch: int, crop: tuple[int, int], workdir: str | Path):
-    """A short student run on ``shards`` (the label config's model and transforms)."""
+                steps: int, batch: int, crop: tuple[int, int], workdir: str | Path, cache_mb: float = 0.0,
+                step_ends: list[float] | None = None):
+    """A short student run on ``shards`` (the label config's model and transforms). ``cache_mb`` 0 (default): the
+    reader decodes every row again each epoch, as in a run whose data exceeds ``student.cache_mb``. ``step_ends``
+    collects the clock (perf_counter) at the end of every step."""
     from tasks.config import from_dict, to_dict
     from tasks.stages import train_student
 
     data = to_dict(label_config)
-    data["student"].update(steps=steps, batch_size=batch, crop=list(crop), ckpt_every=steps, log_every=steps)
+    data["student"].update(steps=steps, batch_size=batch, crop=list(crop), ckpt_every=steps, cache_mb=cache_mb,
+                           log_every=1 if step_ends is not None else steps)
     out_dir = Path(tempfile.mkdtemp(prefix="student-", dir=workdir))
-    return train_student(from_dict(data), list(shards), init_checkpoint, out_dir, shard_sha256=sha256)
+    on_progress = (lambda _: step_ends.append(time.perf_counter())) if step_ends is not None else None
+    return train_student(from_dict(data), list(shards), init_checkpoint, out_dir, shard_sha256=sha256,
+                         on_progress=on_progress)
 
 
 def bench_teacher_input(settings, *, label_config, workdir: str | Path) -> dict:

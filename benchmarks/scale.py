@@ -45,12 +45,13 @@ def _label_all(cfg, members: list[str], folder: Path) -> tuple[list[str], list[s
 
 
 def _reader_growth_mb(paths: list[str], *, seed: int) -> tuple[float, float]:
-    """Peak resident-memory growth while a student's reader (ShardStream) reads every row of ``paths`` once, and
-    the decoded size of all those rows (what a reader holding the whole dataset would keep), MiB."""
+    """Peak resident-memory growth while a student's reader (ShardStream with no budget for kept shards: a window
+    of two) reads every row of ``paths`` once, and the decoded size of all those rows (what a reader holding the
+    whole dataset would keep), MiB. A reader's kept shards stay within student.cache_mb (tests/test_input_pipeline)."""
     from tasks.stages import ShardStream
 
     gc.collect()
-    stream = ShardStream(paths, seed=seed)
+    stream = ShardStream(paths, seed=seed, cache_mb=0)
     base = peak = resident_mb()
     decoded = 0.0
     for k in range(len(stream)):
@@ -77,7 +78,8 @@ def bench_scale(settings: BenchSettings, *, device: torch.device, workdir: str |
                            f"model.width={settings.scale_width}", f"labels.shard_size={settings.scale_shard_size}",
                            "labels.members_per_teacher=1"])
         data = to_dict(cfg)
-        data["student"].update(steps=settings.scale_student_steps, batch_size=settings.student_batch,
+        # cache_mb 0: every shard is read again each epoch, as in a run whose data exceeds student.cache_mb
+        data["student"].update(steps=settings.scale_student_steps, batch_size=settings.student_batch, cache_mb=0,
                                crop=list(settings.scale_size), ckpt_every=settings.scale_student_steps,
                                log_every=settings.scale_student_steps)
         configs[name] = from_dict(data)

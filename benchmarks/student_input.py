@@ -1,18 +1,67 @@
-"""student_input: how fast one core builds student samples (KITTI and demo sizes), and how long the student waits
-for its shard data (rows of real resolution with the demo crops, and the labelled 64×96 shards)."""
+"""student_input: how fast one core builds student samples (KITTI and demo sizes), how long the student waits
+for its shard data (rows of real resolution with the demo crops, and the labelled 64×96 shards), and its step on
+rows of real resolution against the same step on the rows pre-cropped to what it sees."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Sequence
 
-from benchmarks.harness import BenchSettings, log
+from benchmarks.harness import BenchSettings, interleave, log, median, paired_ratio
 from benchmarks.input_pipeline import samples_per_s_per_core, student_run, wait_fraction, write_input_shard
 
 
+def bench_step_vs_precropped(settings: BenchSettings, *, init_checkpoint: str, label_config, device,
+                             workdir: str | Path) -> dict:
+    """The student's steady-state step (mean over the epochs after its first) on rows of real size, over
+    the same step on those rows pre-cropped to the crop: with the rows kept decoded (they fit student.cache_mb, as
+    in the README's real-scene run) and streamed (cache_mb 0: read and decoded again each epoch). Interleaved
+    rounds, median of the per-round ratios."""
+    size, per_shard = settings.input_real_size, settings.precrop_shard_rows
+    if settings.precrop_rows % per_shard:
+        raise ValueError(f"precrop_rows={settings.precrop_rows} is not a multiple of precrop_shard_rows={per_shard}")
+    full, cropped = [], []
+    for k in range(settings.precrop_rows // per_shard):
+        full.append(write_input_shard(Path(workdir) / f"precrop-full-{k}.parquet", size=size, rows=per_shard,
+                                      seed=6 + k))
+        cropped.append(write_input_shard(Path(workdir) / f"precrop-cropped-{k}.parquet", size=size, rows=per_shard,
+                                         seed=6 + k, crop=settings.precrop_crop))
+    epoch = -(-settings.precrop_rows // settings.precrop_batch)  # steps an epoch
+    if settings.precrop_steps < 2 * epoch:
+        raise ValueError(f"precrop_steps={settings.precrop_steps} leaves no whole epoch after the first ({epoch} "
+                         f"steps each)")
+    # the steps of whole epochs after the first (which decodes every row): a mean, since the reading of a streamed
+    # epoch falls on a few of its steps (a median would not see it)
+    timed = (settings.precrop_steps - epoch) // epoch * epoch
+    steps: dict[str, list[float]] = {"kept": [], "precropped": [], "streamed": []}
+
+    def run(name: str, shards: list[dict], cache_mb: float) -> None:
+        ends: list[float] = []
+        student_run(label_config, shards=[s["path"] for s in shards], sha256=[s["sha256"] for s in shards],
+                    init_checkpoint=init_checkpoint, steps=settings.precrop_steps, batch=settings.precrop_batch,
+                    crop=settings.precrop_crop, workdir=workdir, cache_mb=cache_mb, step_ends=ends)
+        steps[name].append((ends[epoch + timed - 1] - ends[epoch - 1]) / timed)
+
+    log(f"student_input: step on {settings.input_real_size[0]}x{settings.input_real_size[1]} rows vs the same rows "
+        f"pre-cropped to {settings.precrop_crop[0]}x{settings.precrop_crop[1]}, batch {settings.precrop_batch}, "
+        f"{settings.precrop_steps} steps, {settings.precrop_rows} rows in shards of {per_shard}, "
+        f"{settings.repeats} rounds")
+    interleave({"kept": lambda: run("kept", full, 1024.0), "precropped": lambda: run("precropped", cropped, 1024.0),
+                "streamed": lambda: run("streamed", full, 0.0)}, repeats=settings.repeats, device=device, warmup=0)
+    log("student_input: s a step per round " + ", ".join(f"{k} {[round(t, 3) for t in v]}" for k, v in steps.items()))
+    return {"precrop_crop": list(settings.precrop_crop), "precrop_rows": list(settings.input_real_size),
+            "step_ms_kept": median(steps["kept"]) * 1e3, "step_ms_precropped": median(steps["precropped"]) * 1e3,
+            "step_ms_streamed": median(steps["streamed"]) * 1e3,
+            # step on real-size rows (kept decoded) / on the same rows pre-cropped: 1 when the input costs nothing
+            "step_vs_precropped": paired_ratio(steps["kept"], steps["precropped"]),
+            # the same with every row read and decoded again each epoch (data larger than student.cache_mb)
+            "step_vs_precropped_streamed": paired_ratio(steps["streamed"], steps["precropped"])}
+
+
 def bench_student_input(settings: BenchSettings, *, shards: Sequence[str], sha256: Sequence[str] | None,
-                        init_checkpoint: str, label_config, workdir: str | Path) -> dict:
-    """Samples/s per core, and the share of a short student run spent waiting for batches (steady state)."""
+                        init_checkpoint: str, label_config, workdir: str | Path, device=None) -> dict:
+    """Samples/s per core, the share of a short student run spent waiting for batches (steady state, every row
+    decoded again each epoch), and, given the ``device``, the step against pre-cropped rows."""
     out: dict = {}
     for name, size, crop in (("", settings.input_kitti_size, settings.input_kitti_crop),
                              ("_demo", settings.input_real_size, settings.student_crop),
@@ -41,4 +90,7 @@ def bench_student_input(settings: BenchSettings, *, shards: Sequence[str], sha25
                 "wait_fraction_64x96": wait_fraction(small), "step_ms_64x96": small.wall_s / max(1, small.step) * 1e3})
     # the same student step on rows of real size ÷ on 64×96 rows (almost pre-cropped): 1 when the input is hidden
     out["step_time_vs_small_rows"] = out["step_ms"] / out["step_ms_64x96"]
+    if device is not None:
+        out.update(bench_step_vs_precropped(settings, init_checkpoint=init_checkpoint, label_config=label_config,
+                                            device=device, workdir=workdir))
     return out

@@ -184,7 +184,7 @@ def run_benchmarks(*, quick: bool) -> dict:
         section("ray", lambda: _ray_section(settings, workdir=work / "ray", device=device))
         section("student_input", lambda: bm.bench_student_input(
             settings, shards=labelled["shards"], sha256=labelled["sha256"], init_checkpoint=labelled["members"][0],
-            label_config=labelled["config"], workdir=work))
+            label_config=labelled["config"], workdir=work, device=device))
         section("teacher_input", lambda: bm.bench_teacher_input(settings, label_config=labelled["config"],
                                                                  workdir=work))
         section("ddp", lambda: _ddp_section(settings, workdir=work / "ddp", device=device))

@@ -149,6 +149,9 @@ class StudentConfig(StageConfig):
     photometric: str = "census"
     init_from: str = "teacher0"
     transforms: TransformConfig = field(default_factory=TransformConfig)
+    #: MiB of decoded shard rows the reader keeps across epochs, per loader process (the training process, or each of
+    #: its loader_workers); 0 = stream every shard each epoch (ShardStream). Rows are the same either way: unhashed
+    cache_mb: float = 1024.0
 
 
 @dataclass
@@ -160,6 +163,8 @@ class FinetuneConfig(StageConfig):
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     semi_supervised: bool = False
     semi_steps: int = 1000
+    #: MiB of decoded self-annotated shard rows the semi-supervised stage keeps across epochs, as student.cache_mb
+    cache_mb: float = 1024.0
 
 
 @dataclass
@@ -254,8 +259,9 @@ def _preset_paper() -> dict:
         "labels": {"shard_size": 64, "max_in_flight": 8, "num_gpus": 0.5},
         # loader workers = num_cpus − 1 (auto on a GPU); batch 4 ÷ (~10 samples/s per core at 320×896 × ~0.1 s
         # a GPU step) = 4 workers, plus one for slack (README, "The rule for loader_workers")
+        # cache_mb 0: KITTI raw (~40k pairs) decodes to ~900 GB; kept rows would save < 1 % of the reading
         "student": {"steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000, "log_every": 100,
-                    "num_gpus": 1.0, "num_cpus": 6.0, "optim": dict(_PAPER_OPTIM)},
+                    "num_gpus": 1.0, "num_cpus": 6.0, "cache_mb": 0, "optim": dict(_PAPER_OPTIM)},
         "finetune": {"data": ["kitti2015:/data/kitti2015", "kitti2012:/data/kitti2012"], "steps": 1000000,
                      "semi_steps": 600000, "batch_size": 4, "crop": [320, 896], "ckpt_every": 5000,
                      "log_every": 100, "num_gpus": 1.0, "num_cpus": 4.0, "augment": kitti_augment,
@@ -392,6 +398,9 @@ def validate(cfg: Config) -> Config:
                f"in equal shares)")
         _check(stage.loader_workers >= -1, f"{name}.loader_workers", stage.loader_workers,
                ">= 0 worker processes, or -1 for auto (0 on CPU, num_cpus − 1 on a GPU)")
+    for name in ("student", "finetune"):
+        cache_mb = getattr(cfg, name).cache_mb
+        _check(cache_mb >= 0, f"{name}.cache_mb", cache_mb, ">= 0 MiB (0 = read every shard anew each epoch)")
     _check(cfg.finetune.workers == 1, "finetune.workers", cfg.finetune.workers,
            "1 (fine-tuning runs in one actor; teacher.workers and student.workers can be larger)")
     t = cfg.teacher
@@ -513,6 +522,7 @@ _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
 for _stage in ("teacher", "student", "finetune"):
     _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "workers"),
                   (_stage, "loader_workers")}
+_UNHASHED |= {("student", "cache_mb"), ("finetune", "cache_mb")}
 _UNHASHED |= {("labels", "num_cpus"), ("labels", "num_gpus"), ("labels", "max_in_flight")}
 #: where the frames are stored does not change what is trained (by reference, their sha256 is checked on reading); the
 #: labelling stage relabels shards whose frames mode differs from labels.frames

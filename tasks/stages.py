@@ -141,14 +141,24 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | P
 
 class ShardStream:
     """The rows of a list of shards in a seeded, shard-blocked shuffle: each epoch permutes the shards and the rows
-    inside each shard, so a reader holds one or two shards in memory at a time (bounded memory)."""
+    inside each shard.
 
-    def __init__(self, shard_paths: Sequence[str | Path], *, seed: int, cache: int = 2,
+    Memory is bounded by ``cache_mb`` plus a window of the ``window`` most recently read shards. Decoded shards are
+    *kept* (across epochs: never read or decoded again) while their decoded size fits ``cache_mb``; the shards
+    beyond it stream through the window, read and decoded once an epoch. An epoch visits every shard once, so a
+    budget that holds a fraction ``f`` of the data saves ``f`` of the reading (a plain LRU over a cyclic scan
+    larger than itself would save nothing). Rows are read-only arrays: a transform that wrote into one would
+    change later epochs.
+    """
+
+    def __init__(self, shard_paths: Sequence[str | Path], *, seed: int, cache_mb: float = 0.0, window: int = 2,
                  sha256: Sequence[str] | None = None):
         import pyarrow.parquet as pq
 
         if not shard_paths:
             raise DataError("no pseudo-label shards to train the student on; run `distillflow label` first")
+        if cache_mb < 0 or window < 1:
+            raise ValueError(f"need cache_mb >= 0 and window >= 1, got cache_mb={cache_mb}, window={window}")
         self.paths = [str(p) for p in shard_paths]
         if sha256 is not None and len(sha256) != len(self.paths):
             raise ValueError(f"got {len(sha256)} sha256 values for {len(self.paths)} shards")
@@ -159,16 +169,31 @@ class ShardStream:
         if self.n == 0:
             raise DataError(f"the pseudo-label shards {self.paths} hold no rows; relabel with `distillflow label`")
         self.seed = seed
-        self._cache: OrderedDict[int, list[dict]] = OrderedDict()
-        self._cache_size = cache
+        self.cache_bytes = int(cache_mb * 2**20)
+        self.window = window
+        self._reset()
+
+    def _reset(self) -> None:
+        self._kept: dict[int, list[dict]] = {}  # decoded shards held for the whole run (within cache_bytes)
+        self.kept_bytes = 0
+        self._window: OrderedDict[int, list[dict]] = OrderedDict()  # the most recently read of the others
         self._frames = None  # one FrameReader for the stream (frames by reference: its datasets stay open)
+        #: shards read and decoded so far (the same shard again when it was not kept)
+        self.reads = 0
 
     def __len__(self) -> int:
         return self.n
 
     def __getstate__(self) -> dict:
-        """Pickled (to a loader worker) without its cache of decoded rows and opened datasets."""
-        return dict(self.__dict__, _cache=OrderedDict(), _frames=None)
+        """Pickled (to a loader worker) without its decoded rows and opened datasets."""
+        state = dict(self.__dict__)
+        for key in ("_kept", "kept_bytes", "_window", "_frames", "reads"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._reset()
 
     def _epoch_plan(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
         rng = np.random.default_rng([self.seed, epoch, 15485863])
@@ -179,15 +204,28 @@ class ShardStream:
     def _rows(self, shard: int) -> list[dict]:
         from tasks.shards import FrameReader, read_shard, shard_rows
 
-        if shard in self._cache:
-            self._cache.move_to_end(shard)
-            return self._cache[shard]
+        if shard in self._kept:
+            return self._kept[shard]
+        if shard in self._window:
+            self._window.move_to_end(shard)
+            return self._window[shard]
         self._frames = self._frames or FrameReader()
         rows = list(shard_rows(self._read(shard) if self.sha256 else read_shard(self.paths[shard]),
                                frames=self._frames))
-        self._cache[shard] = rows
-        while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
+        self.reads += 1
+        size = 0
+        for row in rows:
+            for value in row.values():
+                if isinstance(value, np.ndarray):
+                    value.flags.writeable = False
+                    size += value.nbytes
+        if self.kept_bytes + size <= self.cache_bytes:
+            self._kept[shard] = rows
+            self.kept_bytes += size
+        else:
+            self._window[shard] = rows
+            while len(self._window) > self.window:
+                self._window.popitem(last=False)
         return rows
 
     def _read(self, shard: int):
@@ -310,7 +348,8 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
     seed_everything(seed)
     model = build_stage_model(cfg)
     init_state = load_init_weights(cfg, init_checkpoint) if init_checkpoint else None
-    objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed, sha256=shard_sha256), seed=seed)
+    objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed, sha256=shard_sha256,
+                                                      cache_mb=cfg.student.cache_mb), seed=seed)
     extra = {"arch": cfg.model.arch, "width": cfg.model.width,
              "config_hash": stage_hash or config_hash(cfg, section="student"),
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
@@ -378,7 +417,7 @@ def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path
     seed_everything(seed)
     model = build_stage_model(cfg)
     init_state = load_init_weights(cfg, init_checkpoint)
-    stream = ShardStream(self_annotated, seed=seed) if self_annotated else None
+    stream = ShardStream(self_annotated, seed=seed, cache_mb=cfg.finetune.cache_mb) if self_annotated else None
     objective = SupervisedObjective(cfg.finetune, open_training_data(cfg.finetune.data), seed=seed,
                                     self_annotated=stream)
     stage = cfg.finetune

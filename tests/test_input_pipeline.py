@@ -98,3 +98,63 @@ def test_teacher_trained_with_workers_resumes_bitwise_and_equals_the_in_process_
     a = ckpt.load_model_weights(inline.checkpoints[-1])[0]
     b = ckpt.load_model_weights(rest.checkpoints[-1])[0]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _same_row(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        np.array_equal(a[k], b[k]) if isinstance(a[k], np.ndarray) else a[k] == b[k] for k in a)
+
+
+def test_shard_stream_keeps_decoded_shards_within_its_budget_and_serves_the_same_rows(tmp_path):
+    """Three epochs over 6 shards: a budget holding everything reads each shard once, a budget of 2 shards reads
+    fewer than streaming (cache_mb=0) and keeps within it; all three serve the very same rows, read-only, and a
+    pickled stream (a loader worker's copy) starts empty and serves them too."""
+    import pickle
+
+    paths = [bm.write_input_shard(tmp_path / f"part-{i}.parquet", size=(40, 56), rows=2, seed=i)["path"]
+             for i in range(6)]
+    everything = ShardStream(paths, seed=2, cache_mb=64)
+    rows = [everything.row(k) for k in range(3 * len(everything))]
+    assert everything.reads == 6 and len(everything._kept) == 6
+    per_shard = everything.kept_bytes / 6
+    some = ShardStream(paths, seed=2, cache_mb=2.5 * per_shard / 2**20)
+    none = ShardStream(paths, seed=2, cache_mb=0)
+    for stream in (some, none):
+        assert all(_same_row(stream.row(k), row) for k, row in enumerate(rows))
+    assert len(some._kept) == 2 and some.kept_bytes <= some.cache_bytes
+    assert none.kept_bytes == 0 and len(none._window) <= 2
+    assert everything.reads < some.reads < none.reads and none.reads >= 3 * 6 - 2
+    with pytest.raises(ValueError, match="read-only"):
+        everything.row(0)["img1"][0, 0, 0] = 0.0  # a transform writing into a kept row would change later epochs
+    copy = pickle.loads(pickle.dumps(everything))
+    assert copy.reads == 0 and copy.kept_bytes == 0 and _same_row(copy.row(5), rows[5])
+
+
+def test_student_cache_mb_is_checked_and_not_hashed():
+    a = load_config(preset="tiny")
+    b = load_config(preset="tiny", overrides=["student.cache_mb=0", "finetune.cache_mb=16"])
+    assert a.student.cache_mb == 1024 and b.student.cache_mb == 0 and b.finetune.cache_mb == 16
+    assert config_hash(a) == config_hash(b)  # the rows are the same with any budget
+    with pytest.raises(ConfigError, match="student.cache_mb"):
+        load_config(preset="tiny", overrides=["student.cache_mb=-1"])
+
+
+@pytest.mark.slow
+def test_student_with_kept_rows_resumes_bitwise_and_equals_the_streaming_run(tmp_path, real_size_shard):
+    """10 steps of 2 over 6 rows (3+ epochs, later ones from kept rows): stopped at 5 and resumed (its reader
+    starts empty), it ends with the weights of the uninterrupted run, and of a run that streams every epoch."""
+    from tasks.stages import train_student
+
+    base = ["student.steps=10", "student.ckpt_every=4", "student.batch_size=2", "student.crop=[48, 64]",
+            "student.transforms.superpixel_prob=1.0"]
+    kept = load_config(preset="tiny", overrides=base)
+    full = train_student(kept, [real_size_shard["path"]], None, tmp_path / "full")
+    part = train_student(kept, [real_size_shard["path"]], None, tmp_path / "split", stop_after=5)
+    rest = train_student(kept, [real_size_shard["path"]], None, tmp_path / "split")
+    streamed = train_student(load_config(preset="tiny", overrides=[*base, "student.cache_mb=0"]),
+                             [real_size_shard["path"]], None, tmp_path / "streamed")
+    assert not part.finished and rest.resumed_from == 4 and rest.finished
+    a = ckpt.load_model_weights(full.checkpoints[-1])[0]
+    for other in (rest, streamed):
+        b = ckpt.load_model_weights(other.checkpoints[-1])[0]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
