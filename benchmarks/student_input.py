@@ -48,8 +48,9 @@ def bench_step_vs_precropped(settings: BenchSettings, *, init_checkpoint: str, l
         f"{settings.repeats} rounds")
     interleave({"kept": lambda: run("kept", full, 1024.0), "precropped": lambda: run("precropped", cropped, 1024.0),
                 "streamed": lambda: run("streamed", full, 0.0)}, repeats=settings.repeats, device=device, warmup=0)
-    log("student_input: s a step per round " + ", ".join(f"{k} {[round(t, 3) for t in v]}" for k, v in steps.items()))
-    return {"precrop_crop": list(settings.precrop_crop), "precrop_rows": list(settings.input_real_size),
+    rounds = ", ".join(f"{name} {[round(t, 3) for t in times]}" for name, times in steps.items())
+    log(f"student_input: seconds a step, per round: {rounds}")
+    return {"precrop_crop": list(settings.precrop_crop), "precrop_size": list(size),
             "step_ms_kept": median(steps["kept"]) * 1e3, "step_ms_precropped": median(steps["precropped"]) * 1e3,
             "step_ms_streamed": median(steps["streamed"]) * 1e3,
             # step on real-size rows (kept decoded) / on the same rows pre-cropped: 1 when the input costs nothing
