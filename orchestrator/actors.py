@@ -14,6 +14,8 @@ from dataclasses import asdict
 
 import ray
 
+from tasks import REPRODUCIBLE_ENV
+
 #: how often Ray restarts a dead actor, and retries the call it was running (it then resumes from its checkpoint)
 MAX_RESTARTS = 3
 
@@ -26,7 +28,10 @@ def init_ray(*, address: str | None, num_cpus: int, num_gpus: int | None = None)
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS")
-    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0"}}
+    # workers of a cluster started elsewhere do not inherit this process's environment: pass what makes results
+    # reproducible (tasks.REPRODUCIBLE_ENV) with it
+    reproducible = {key: os.environ.get(key, value) for key, value in REPRODUCIBLE_ENV.items()}
+    env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0", **reproducible}}
     if address:
         check_reachable(address)
         ray.init(address=address, runtime_env=env, log_to_driver=True)

@@ -14,6 +14,7 @@ import pytest
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+import tasks  # noqa: E402,F401  (sets MKL_CBWR before torch loads MKL: results equal across processes)
 
 
 def _free_port() -> int:
