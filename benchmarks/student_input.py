@@ -46,7 +46,8 @@ def bench_step_vs_precropped(settings: BenchSettings, *, init_checkpoint: str, l
         f"pre-cropped to {settings.precrop_crop[0]}x{settings.precrop_crop[1]}, batch {settings.precrop_batch}, "
         f"{settings.precrop_steps} steps, {settings.precrop_rows} rows in shards of {per_shard}, "
         f"{settings.repeats} rounds")
-    interleave({"kept": lambda: run("kept", full, 1024.0), "precropped": lambda: run("precropped", cropped, 1024.0),
+    budget = label_config.student.cache_mb  # the product's default: these rows fit it
+    interleave({"kept": lambda: run("kept", full, budget), "precropped": lambda: run("precropped", cropped, budget),
                 "streamed": lambda: run("streamed", full, 0.0)}, repeats=settings.repeats, device=device, warmup=0)
     rounds = ", ".join(f"{name} {[round(t, 3) for t in times]}" for name, times in steps.items())
     log(f"student_input: seconds a step, per round: {rounds}")
