@@ -23,7 +23,7 @@ from typing import Callable, Iterator
 
 import torch
 
-from benchmarks.harness import BenchSettings, demo_config, log, median, synchronize, synthetic_spec
+from distillflow.benchmarks.harness import BenchSettings, demo_config, log, median, synchronize, synthetic_spec
 
 #: the paper's training crop and KITTI's inference size
 TRAIN_SIZE, INFER_SIZE, BATCH = (320, 896), (384, 1280), 4
@@ -82,10 +82,10 @@ def _parity(name: str, fn: Callable[[torch.device], object], *, device: torch.de
 
 def check_parity(sizes: SmokeSizes, *, device: torch.device) -> dict:
     """CPU vs ``device`` on the same inputs: warp, cost volume (+ gradient), census, IRR-PWC (fw flows)."""
-    from models import build_model
-    from models.correlation import cost_volume
-    from models.warp import warp
-    from tasks.losses import census_loss, census_transform
+    from distillflow.models import build_model
+    from distillflow.models.correlation import cost_volume
+    from distillflow.models.warp import warp
+    from distillflow.tasks.losses import census_loss, census_transform
 
     h, w = sizes.parity
     g = torch.Generator().manual_seed(0)
@@ -144,8 +144,8 @@ def _measure(step: Callable[[], object], *, repeats: int, device: torch.device) 
 def student_step_fn(*, size: tuple[int, int], batch: int, width: float, device: torch.device) -> Callable[[], float]:
     """One student step (variant 2: distillation of a labelled flow + confidence, smoothness; backward, Adam) on a
     fixed batch."""
-    from models import build_model
-    from tasks.stages import StudentObjective
+    from distillflow.models import build_model
+    from distillflow.tasks.stages import StudentObjective
 
     cfg = demo_config([f"model.width={width}", f"student.crop=[{size[0]}, {size[1]}]", f"student.batch_size={batch}"])
     torch.manual_seed(0)
@@ -194,8 +194,8 @@ def estimate_step_memory(kind: str, *, size: tuple[int, int], batch: int, width:
     """An estimate of a training step's peak memory in GiB, counted on CPU: weights + gradients + Adam's two
     moments (16 bytes per parameter) + the activations autograd saves (counted at ``size``, times ``scale``: counted
     at a quarter of the pixels, scale = 4). Workspaces and the backward's transient buffers are not in it."""
-    from models import build_model
-    from tasks.stages import StudentObjective, TeacherObjective, open_training_data
+    from distillflow.models import build_model
+    from distillflow.tasks.stages import StudentObjective, TeacherObjective, open_training_data
 
     cfg = demo_config([f"model.width={width}", f"teacher.crop=[{size[0]}, {size[1]}]",
                        f"student.crop=[{size[0]}, {size[1]}]", f"teacher.batch_size={batch}",
@@ -220,7 +220,7 @@ def estimate_step_memory(kind: str, *, size: tuple[int, int], batch: int, width:
 
 def check_steps(sizes: SmokeSizes, *, device: torch.device) -> dict:
     """Teacher and student step at batch ``sizes.batch`` and ``sizes.train``: ms per step and peak memory."""
-    from benchmarks.train_step import teacher_step_fn
+    from distillflow.benchmarks.train_step import teacher_step_fn
 
     out = {"size": list(sizes.train), "batch": sizes.batch, "width": sizes.width,
            "cudnn_benchmark": device.type == "cuda"}
@@ -240,10 +240,10 @@ def check_steps(sizes: SmokeSizes, *, device: torch.device) -> dict:
 
 def check_inference(sizes: SmokeSizes, *, device: torch.device) -> dict:
     """Forward and backward flow of one pair at ``sizes.infer`` (as ``distillflow infer``): ms and peak memory."""
-    from benchmarks.inference import synthetic_pair
-    from models import build_model
-    from tasks.infer import to_tensor
-    from tasks.train import predict_pair
+    from distillflow.benchmarks.inference import synthetic_pair
+    from distillflow.models import build_model
+    from distillflow.tasks.infer import to_tensor
+    from distillflow.tasks.train import predict_pair
 
     torch.manual_seed(0)
     model = build_model("irr_pwc", width=sizes.width).to(device).eval()
@@ -265,10 +265,10 @@ def check_checkpoint(sizes: SmokeSizes, *, device: torch.device, workdir: Path) 
     """A teacher trained on ``device`` into checkpoints: loaded on CPU (optimiser state on CPU), back on
     ``device`` (state there), and a resume on ``device`` (2 + 2 steps against 4) with the same checkpoints and
     weights equal to a tolerance."""
-    from models import build_model
-    from tasks import checkpoint as ckpt
-    from tasks.stages import train_teacher
-    from tasks.train import make_optimizer
+    from distillflow.models import build_model
+    from distillflow.tasks import checkpoint as ckpt
+    from distillflow.tasks.stages import train_teacher
+    from distillflow.tasks.train import make_optimizer
 
     spec = synthetic_spec(n=4, size=(64, 96))
     cfg = demo_config(["train_data=" + json.dumps([spec]), "model.width=0.25", "teacher.crop=[64, 96]",
@@ -296,8 +296,8 @@ def check_checkpoint(sizes: SmokeSizes, *, device: torch.device, workdir: Path) 
 def check_student_input(settings: BenchSettings, sizes: SmokeSizes, *, device: torch.device, workdir: Path) -> dict:
     """The student's input wait (Prefetcher wait / run time) at ``sizes.train``, on shards of that size labelled
     on ``device`` by one member."""
-    from benchmarks.labeling import bench_labeling
-    from benchmarks.student_input import bench_student_input
+    from distillflow.benchmarks.labeling import bench_labeling
+    from distillflow.benchmarks.student_input import bench_student_input
 
     at = dataclasses.replace(settings, repeats=1, label_teachers=1, label_members_per_teacher=1,
                              label_width=sizes.width, label_size=sizes.train, label_pairs=max(4, sizes.batch),

@@ -289,7 +289,7 @@ def synthetic_spec(*, n: int, size: tuple[int, int], split: str = "train") -> st
 
 def demo_config(overrides: Sequence[str]):
     """The demo preset with ``overrides`` (device auto)."""
-    from tasks.config import load_config
+    from distillflow.tasks.config import load_config
 
     return load_config(preset="demo", overrides=list(overrides))
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from benchmarks.harness import (BenchSettings, demo_config, interleave, log, median, synthetic_spec)
+from distillflow.benchmarks.harness import (BenchSettings, demo_config, interleave, log, median, synthetic_spec)
 
 # ---------------------------------------------------------------------------------------------------------------
 # labeling: the ensemble labelling of one shard against the bare forward passes of its members
@@ -17,8 +17,8 @@ from benchmarks.harness import (BenchSettings, demo_config, interleave, log, med
 def make_checkpoints(folder: str | Path, *, teachers: int, members_per_teacher: int, width: float,
                      arch: str = "irr_pwc", seed: int = 0) -> list[str]:
     """Save ``teachers × members_per_teacher`` freshly built networks as real checkpoints (t<i>/ckpt-<k>.pt)."""
-    from models import build_model
-    from tasks.checkpoint import save_checkpoint
+    from distillflow.models import build_model
+    from distillflow.tasks.checkpoint import save_checkpoint
 
     paths = []
     for t in range(teachers):
@@ -38,7 +38,7 @@ def read_flow_column(path: str | Path, column: str) -> np.ndarray:
     and spreads in 1/spread_scale px."""
     import pyarrow.parquet as pq
 
-    from tasks.shards import tensor_values
+    from distillflow.tasks.shards import tensor_values
 
     table = pq.read_table(str(path))
     values = tensor_values(table, column)
@@ -71,7 +71,7 @@ def shard_bytes_per_pixel(path: str | Path) -> dict:
 
 def ensemble_like(flow: np.ndarray, rng: np.random.Generator, *, members: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Mean and spread of ``members`` noisy copies of ``flow`` (Gaussian noise blurred over σ = 2 px)."""
-    from tasks.shards import flow_spread
+    from distillflow.tasks.shards import flow_spread
 
     copies = np.stack([flow + 3 * cv2.GaussianBlur(rng.normal(scale=0.6, size=flow.shape).astype(np.float32),
                                                    (0, 0), 2.0) for _ in range(members)])
@@ -81,7 +81,7 @@ def ensemble_like(flow: np.ndarray, rng: np.random.Generator, *, members: int = 
 def label_rows(*, pairs: int, size: tuple[int, int], seed: int = 0) -> list[dict]:
     """Shard rows of ``pairs`` synthetic scenes with ensemble-like labels: the scenes' exact forward and backward
     flows plus smooth noise per member (10 members), their mean and spread, and 1 − the scenes' occlusion."""
-    from tasks.datasets import open_dataset
+    from distillflow.tasks.datasets import open_dataset
 
     ds = open_dataset(f"synthetic?split=train&n={pairs}&size={size[0]}x{size[1]}")
     rng = np.random.default_rng(seed)
@@ -107,14 +107,14 @@ def bench_labeling(settings: BenchSettings, *, device: torch.device, workdir: st
     the members afresh) and ``pure`` (the same forward passes on prepared tensors). A worker's first shard costs
     label + load.
     """
-    from tasks.checkpoint import checkpoint_fingerprint
-    from tasks.config import to_dict
-    from tasks.datasets import open_dataset
-    from tasks.infer import to_tensor
-    from tasks.labeling import label_shard, plan_shards, shard_metadata
-    from tasks.pseudo_label import forget_reused_members, label_samples, load_members
-    from tasks.shards import write_shard
-    from tasks.train import predict_pair
+    from distillflow.tasks.checkpoint import checkpoint_fingerprint
+    from distillflow.tasks.config import to_dict
+    from distillflow.tasks.datasets import open_dataset
+    from distillflow.tasks.infer import to_tensor
+    from distillflow.tasks.labeling import label_shard, plan_shards, shard_metadata
+    from distillflow.tasks.pseudo_label import forget_reused_members, label_samples, load_members
+    from distillflow.tasks.shards import write_shard
+    from distillflow.tasks.train import predict_pair
 
     workdir = Path(workdir)
     spec = synthetic_spec(n=settings.label_pairs, size=settings.label_size)

@@ -7,8 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-from benchmarks.harness import BenchSettings, interleave, log, median, paired_ratio
-from benchmarks.input_pipeline import samples_per_s_per_core, student_run, wait_fraction, write_input_shard
+from distillflow.benchmarks.harness import BenchSettings, interleave, log, median, paired_ratio
+from distillflow.benchmarks.input_pipeline import samples_per_s_per_core, student_run, wait_fraction, write_input_shard
 
 
 def bench_step_vs_precropped(settings: BenchSettings, *, init_checkpoint: str, label_config, device,

@@ -12,21 +12,21 @@ from pathlib import Path
 from typing import Sequence
 
 
-from benchmarks.harness import (BenchSettings)
+from distillflow.benchmarks.harness import (BenchSettings)
 
 # ---------------------------------------------------------------------------------------------------------------
 # ray (the parts without Ray): two teachers one after the other in this process, or as two bare processes
 
 def ray_teacher_config(settings: BenchSettings):
     """The tiny preset with ``teacher_steps`` steps: a short teacher run."""
-    from tasks.config import load_config
+    from distillflow.tasks.config import load_config
 
     steps = settings.teacher_steps
     return load_config(preset="tiny", overrides=[f"teacher.steps={steps}", f"teacher.log_every={steps}"])
 
 
 _CHILD = ("import json, sys, torch; torch.set_num_threads(int(sys.argv[2])); "
-          "from tasks.config import from_dict; from tasks.stages import train_teacher; "
+          "from distillflow.tasks.config import from_dict; from distillflow.tasks.stages import train_teacher; "
           "cfg = from_dict(json.load(open(sys.argv[1]))); "
           "[train_teacher(cfg, int(i), out) for i, out in zip(sys.argv[3::2], sys.argv[4::2])]")
 
@@ -34,8 +34,8 @@ _CHILD = ("import json, sys, torch; torch.set_num_threads(int(sys.argv[2])); "
 def run_teacher_processes(cfg, groups: Sequence[Sequence[tuple[int, str | Path]]], *, threads: int) -> float:
     """Seconds to train teachers in fresh subprocesses, one per group, in parallel; each process has ``threads``
     torch threads and trains its group's (index, out_dir) teachers one after the other."""
-    from tasks.config import to_dict
-    from tasks.io_atomic import atomic_write_text
+    from distillflow.tasks.config import to_dict
+    from distillflow.tasks.io_atomic import atomic_write_text
 
     first = Path(groups[0][0][1])
     cfg_path = first.parent / f"config-{os.getpid()}-{time.monotonic_ns()}.json"

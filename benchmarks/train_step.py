@@ -8,15 +8,15 @@ from typing import Callable
 
 import torch
 
-from benchmarks.harness import (BenchSettings, demo_config, interleave, log, median, synthetic_spec)
-from benchmarks.flops import count_flops, op_time_shares, peak_cases
+from distillflow.benchmarks.harness import (BenchSettings, demo_config, interleave, log, median, synthetic_spec)
+from distillflow.benchmarks.flops import count_flops, op_time_shares, peak_cases
 
 
 def teacher_step_fn(*, size: tuple[int, int], batch: int, width: float,
                     device: torch.device) -> Callable[[], float]:
     """One teacher training step on a fixed batch (occlusion-masked loss, after the warm-up), as a callable."""
-    from models import build_model
-    from tasks.stages import TeacherObjective, open_training_data
+    from distillflow.models import build_model
+    from distillflow.tasks.stages import TeacherObjective, open_training_data
 
     cfg = demo_config([f"model.width={width}", f"teacher.crop=[{size[0]}, {size[1]}]",
                         f"teacher.batch_size={batch}",

@@ -1,7 +1,7 @@
-"""``python -m orchestrator`` is the ``distillflow`` command."""
+"""``python -m distillflow.orchestrator`` is the ``distillflow`` command (so is ``python -m distillflow``)."""
 
 import sys
 
-from orchestrator.cli import main
+from distillflow.orchestrator.cli import main
 
 sys.exit(main())

@@ -25,15 +25,15 @@ import sys
 import pyarrow.fs as pafs
 import ray
 
-from orchestrator import actors
-from orchestrator.driver import (collect_teachers, launch_teachers, resolve_config, stage_eval, stage_labels,
-                                 stage_student, stage_teachers)
-from orchestrator.progress import ProgressBoard
-from orchestrator.resources import check_cluster_resources
-from orchestrator.rundir import RunDirectory
-from tasks.config import Config
-from tasks.preflight import preflight
-from tasks.storage import RunFS
+from distillflow.orchestrator import actors
+from distillflow.orchestrator.driver import (collect_teachers, launch_teachers, resolve_config, stage_eval, stage_labels,
+                                             stage_student, stage_teachers)
+from distillflow.orchestrator.progress import ProgressBoard
+from distillflow.orchestrator.resources import check_cluster_resources
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks.config import Config
+from distillflow.tasks.preflight import preflight
+from distillflow.tasks.storage import RunFS
 
 COLUMNS = ("epe_all", "epe_noc", "epe_occ")
 

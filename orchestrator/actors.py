@@ -14,7 +14,7 @@ from dataclasses import asdict
 
 import ray
 
-from tasks import REPRODUCIBLE_ENV
+from distillflow.tasks import REPRODUCIBLE_ENV
 
 #: how often Ray restarts a dead actor, and retries the call it was running (it then resumes from its checkpoint)
 MAX_RESTARTS = 3
@@ -63,7 +63,7 @@ def check_reachable(address: str, *, timeout_s: float = 5.0) -> None:
     addresses without a port are left to Ray."""
     import socket
 
-    from tasks.errors import ConfigError
+    from distillflow.tasks.errors import ConfigError
 
     text = address.split("://", 1)[-1].rstrip("/")
     host, sep, port = text.rpartition(":")
@@ -127,7 +127,7 @@ def assigned_device(requested: str = "auto") -> str:
         _CUDA_VIEW = [""] if env is None else [d.strip() for d in env.split(",") if d.strip()]
     if not torch.cuda.is_available():
         if requested.startswith("cuda"):
-            from tasks.errors import ConfigError
+            from distillflow.tasks.errors import ConfigError
 
             raise ConfigError(f"device = {requested!r}: Ray assigned GPU {ids[0]} to this worker but CUDA sees no "
                               f"device there; use device=auto (CPU then) or check the node's CUDA driver")
@@ -158,7 +158,7 @@ class _StageActor:
     """A training stage in an actor; ``progress()`` answers while ``train()`` runs (two concurrent calls)."""
 
     def __init__(self, cfg_dict: dict):
-        from tasks.config import from_dict
+        from distillflow.tasks.config import from_dict
 
         self.cfg = from_dict(cfg_dict)
         self.cfg.device = assigned_device(self.cfg.device)  # the stage trains on exactly what Ray gave the actor
@@ -205,7 +205,7 @@ class TeacherActor(_StageActor):
 
     def train(self, stop_after: int | None = None) -> dict:
         """Train to the configured step count from the newest valid checkpoint; returns the TrainResult as a dict."""
-        from tasks.stages import train_teacher
+        from distillflow.tasks.stages import train_teacher
 
         self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_teacher(self.cfg, self.index, self.out_dir, init=self.init, on_progress=self._on_progress,
@@ -222,7 +222,7 @@ class StudentActor(_StageActor):
               shard_sha256: list[str] | None = None) -> dict:
         """Train (or resume) the student; with ``shard_sha256`` each shard is checked against it as it is read.
         Returns the TrainResult as a dict."""
-        from tasks.stages import train_student
+        from distillflow.tasks.stages import train_student
 
         self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_student(self.cfg, shard_paths, init_checkpoint, out_dir, stage_hash=stage_hash,
@@ -233,7 +233,7 @@ class StudentActor(_StageActor):
     def finetune(self, init_checkpoint: str, out_dir: str, self_annotated: list[str] | None = None,
                  stage_hash: str | None = None) -> dict:
         """Supervised fine-tuning (or, with self-annotated shards, semi-supervised distillation)."""
-        from tasks.stages import train_finetune
+        from distillflow.tasks.stages import train_finetune
 
         self.threads = _set_threads()  # in the thread that trains (a threaded actor runs calls off __init__'s)
         result = train_finetune(self.cfg, init_checkpoint, out_dir, self_annotated=self_annotated,
@@ -253,7 +253,7 @@ def placement(device: str) -> dict:
 
 def _label_shard(cfg_dict: dict, members: list[str], items: list[list], out_path: str, metadata: dict) -> dict:
     """Pseudo-label one shard: load the ensemble once, label its pairs, write the Parquet file atomically."""
-    from tasks.labeling import label_shard
+    from distillflow.tasks.labeling import label_shard
 
     _set_threads()
     cfg_dict = dict(cfg_dict, device=assigned_device(cfg_dict.get("device", "auto")))

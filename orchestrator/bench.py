@@ -28,9 +28,9 @@ from typing import Iterator
 import ray
 import torch
 
-from orchestrator import actors, ddp
-import benchmarks as bm
-from tasks.config import to_dict
+from distillflow.orchestrator import actors, ddp
+from distillflow import benchmarks as bm
+from distillflow.tasks.config import to_dict
 
 
 @contextlib.contextmanager
@@ -159,7 +159,7 @@ def _ddp_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.dev
 
 def run_benchmarks(*, quick: bool) -> dict:
     """Every benchmark; the report as one JSON-able dict (``bench_s`` in each section: its own run time)."""
-    from tasks.train import choose_device
+    from distillflow.tasks.train import choose_device
 
     t_start = time.perf_counter()
     device = choose_device("auto")
@@ -209,7 +209,7 @@ def gpu_placement(*, gpus: float = 0.5) -> dict:
 
 def gpu_tiny_pipeline(workdir: Path) -> dict:
     """``distillflow run --preset tiny`` with every stage on the GPU (teachers 0.5 each, labels 0.5, student 1)."""
-    from orchestrator.cli import main as cli
+    from distillflow.orchestrator.cli import main as cli
 
     run_dir = workdir / "tiny"
     sets = ["teacher.num_gpus=0.5", "labels.num_gpus=0.5", "student.num_gpus=1"]
@@ -227,7 +227,7 @@ def gpu_tiny_pipeline(workdir: Path) -> dict:
 def run_gpu_smoke() -> dict:
     """``distillflow bench --gpu-smoke``: the checks of benchmarks.gpu_smoke, then Ray placement with fractional
     GPUs and the tiny pipeline on the GPU; {"skipped": reason} on a machine without CUDA."""
-    from benchmarks import gpu_smoke
+    from distillflow.benchmarks import gpu_smoke
 
     reason = gpu_smoke.skip_reason()
     if reason is not None:

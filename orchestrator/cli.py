@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from tasks.errors import DataError, DistillFlowError
+from distillflow.tasks.errors import DataError, DistillFlowError
 
 STAGES = ("teachers", "label", "student", "finetune")
 
@@ -83,21 +83,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from tasks.datasets import check_dataset
-    from tasks.evaluate import evaluate, format_table, require_labelled
+    from distillflow.tasks.datasets import check_dataset
+    from distillflow.tasks.evaluate import evaluate, format_table, require_labelled
 
     # every pair checked from its headers (sizes, limits, GT files) before a frame is decoded or a model loaded
     dataset = require_labelled(check_dataset(args.dataset))
     if args.method is not None:
-        from tasks.baselines import classical_flow
+        from distillflow.tasks.baselines import classical_flow
 
         method = args.method
         predict = lambda s: classical_flow(method, s.img1, s.img2)  # noqa: E731
     else:
-        from tasks.infer import FlowPredictor
+        from distillflow.tasks.infer import load_model
 
         method = f"checkpoint:{args.checkpoint}"
-        predict = FlowPredictor(args.checkpoint, device=args.device)
+        predict = load_model(args.checkpoint, device=args.device)
     show = not (args.json or args.no_progress) and sys.stderr.isatty()
     result = evaluate(dataset, predict, method=method, progress=show,
                       warn=lambda m: print(f"warning: {m}", file=sys.stderr))
@@ -111,11 +111,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_infer(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from tasks.flow_io import image_size, read_image, write_flo, write_image, write_kitti_flow
-    from tasks.flow_vis import save_flow_png
-    from tasks.infer import FlowPredictor
-    from tasks.limits import check_frame_size
-    from tasks.preflight import FLOW_OUTPUTS, PICTURE_OUTPUTS, check_outputs
+    from distillflow.tasks.flow_io import image_size, read_image, write_flo, write_image, write_kitti_flow
+    from distillflow.tasks.flow_vis import save_flow_png
+    from distillflow.tasks.infer import load_model
+    from distillflow.tasks.limits import check_frame_size
+    from distillflow.tasks.preflight import FLOW_OUTPUTS, PICTURE_OUTPUTS, check_outputs
 
     check_outputs(inputs=[args.img1, args.img2, args.checkpoint],
                   outputs={"-o": (args.output, tuple(FLOW_OUTPUTS)), "--vis": (args.vis, PICTURE_OUTPUTS),
@@ -128,10 +128,10 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     size = image_size(args.img1)
     same_size(size, image_size(args.img2))  # from the headers: nothing decoded yet
     check_frame_size(args.img1, *size)
-    predictor = FlowPredictor(args.checkpoint, device=args.device)
+    predictor = load_model(args.checkpoint, device=args.device)
     img1, img2 = read_image(args.img1), read_image(args.img2)
     same_size(img1.shape, img2.shape)  # a header that lied about the size
-    out = predictor.predict(img1, img2)
+    out = predictor.predict_both(img1, img2)
     if args.output.lower().endswith(".png"):
         write_kitti_flow(args.output, out["flow"])
     else:
@@ -147,13 +147,13 @@ def _cmd_infer(args: argparse.Namespace) -> int:
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
-    from orchestrator import driver
+    from distillflow.orchestrator import driver
 
     return driver.main(args)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from orchestrator import bench
+    from distillflow.orchestrator import bench
 
     return bench.main(args)
 
@@ -170,7 +170,7 @@ def _cause(exc: BaseException) -> BaseException:
 
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
-    from orchestrator import ablate
+    from distillflow.orchestrator import ablate
 
     return ablate.main(args)
 

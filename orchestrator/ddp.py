@@ -25,8 +25,8 @@ from dataclasses import asdict
 
 import ray
 
-from orchestrator import actors
-from tasks.config import Config, to_dict
+from distillflow.orchestrator import actors
+from distillflow.tasks.config import Config, to_dict
 
 #: how often Ray Train restarts a failed worker group of one stage (each restart resumes from the checkpoint)
 MAX_FAILURES = actors.MAX_RESTARTS
@@ -122,7 +122,7 @@ class _Group(actors._StageActor):
 def _user_error(error: BaseException) -> BaseException:
     """The project's own error (DataError, NumericalError, OSError, ...) a worker raised, so the CLI prints its one
     paragraph; else Ray Train's error as it is."""
-    from tasks.errors import DistillFlowError
+    from distillflow.tasks.errors import DistillFlowError
 
     for failure in (getattr(error, "worker_failures", None) or {}).values():
         cause = getattr(failure, "cause", None) or failure
@@ -135,7 +135,7 @@ def train_storage(out_dir: str) -> str:
     """Where Ray Train keeps its own bookkeeping of a stage's job (a marker file that every worker must see, no
     checkpoints): ``DISTILLFLOW_TRAIN_STORAGE`` if set, else ``ray-train/`` in the stage folder, as the run
     directory is what every node of a cluster sees."""
-    from tasks.storage import RunFS
+    from distillflow.tasks.storage import RunFS
 
     return os.environ.get("DISTILLFLOW_TRAIN_STORAGE") or RunFS.open(out_dir).join("ray-train")
 
@@ -178,9 +178,9 @@ def _worker_loop(config: dict) -> None:
     import torch
     import ray.train
 
-    from tasks.config import from_dict
-    from tasks.stages import train_student, train_teacher
-    from tasks.train import Replicas
+    from distillflow.tasks.config import from_dict
+    from distillflow.tasks.stages import train_student, train_teacher
+    from distillflow.tasks.train import Replicas
 
     context = ray.train.get_context()
     rank, size = context.get_world_rank(), context.get_world_size()

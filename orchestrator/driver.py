@@ -21,17 +21,17 @@ import time
 import ray
 import yaml
 
-from orchestrator import actors, ddp
-from orchestrator.members import ensemble_members, teacher_init
-from orchestrator.progress import ProgressBoard
-from orchestrator.resources import check_cluster_resources, gpu_workers_reusable
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import Config, config_hash, load_config, to_dict
-from tasks.errors import ConfigError, DataError
-from tasks.preflight import check_inputs, init_teacher_index, preflight  # noqa: F401 (check_inputs: API)
-from tasks.storage import RunFS
-from tasks.stages import teacher_stage_hash
+from distillflow.orchestrator import actors, ddp
+from distillflow.orchestrator.members import ensemble_members, teacher_init
+from distillflow.orchestrator.progress import ProgressBoard
+from distillflow.orchestrator.resources import check_cluster_resources, gpu_workers_reusable
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import Config, config_hash, load_config, to_dict
+from distillflow.tasks.errors import ConfigError, DataError
+from distillflow.tasks.preflight import check_inputs, init_teacher_index, preflight  # noqa: F401 (check_inputs: API)
+from distillflow.tasks.storage import RunFS
+from distillflow.tasks.stages import teacher_stage_hash
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
 
@@ -163,7 +163,7 @@ def _stage_status(out_dir: str, expected_hash: str, *, warn=None) -> str:
     A finished stage whose final checkpoint fails its sha256 check is not reused with an older one: it resumes from
     its newest valid checkpoint and recomputes the lost steps (``warn`` reports the skipped file).
     """
-    from tasks.train import read_state
+    from distillflow.tasks.train import read_state
 
     state = read_state(out_dir, warn=warn)
     if state and state.get("finished") and state.get("config_hash") == expected_hash:
@@ -275,8 +275,8 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
                desc: str, rewrite_old_formats: bool = False) -> dict:
     """Write the shards under ``folder`` that are missing, corrupt, made by another ensemble or with another
     ``labels.frames`` (or, with ``rewrite_old_formats``, in an older format); keep the rest (format 1 included)."""
-    from tasks.labeling import plan_shards, shard_metadata
-    from tasks.shards import FORMAT_VERSION, READABLE_FORMATS, validate_shard
+    from distillflow.tasks.labeling import plan_shards, shard_metadata
+    from distillflow.tasks.shards import FORMAT_VERSION, READABLE_FORMATS, validate_shard
 
     t0 = time.perf_counter()
     fingerprint = ckpt.checkpoint_fingerprint(members)
@@ -349,7 +349,7 @@ def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, me
 def _invalid_shards(run: RunDirectory, manifest: dict, *, frames: str | None = None) -> list[str]:
     """One line per shard of a label manifest that is missing or fails its sha256 / schema / fingerprint check (or,
     given ``frames``, stores its frames otherwise)."""
-    from tasks.shards import validate_shard
+    from distillflow.tasks.shards import validate_shard
 
     bad = []
     for s in manifest.get("shards", []):
@@ -436,6 +436,6 @@ def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
 
 def stage_eval(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tuple[list, dict]:
     """Evaluate teacher0, the ensemble, the student (and the fine-tuned model) on ``cfg.eval_data``."""
-    from orchestrator.evaluation import evaluate_models
+    from distillflow.orchestrator.evaluation import evaluate_models
 
     return evaluate_models(cfg, run, board)

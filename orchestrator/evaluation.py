@@ -13,13 +13,13 @@ import numpy as np
 import ray
 import torch
 
-from orchestrator.members import ensemble_members
-from orchestrator.progress import ProgressBoard
-from orchestrator.report import figure_name
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import Config, to_dict
-from tasks.errors import DistillFlowError
+from distillflow.orchestrator.members import ensemble_members
+from distillflow.orchestrator.progress import ProgressBoard
+from distillflow.orchestrator.report import figure_name
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import Config, to_dict
+from distillflow.tasks.errors import DistillFlowError
 
 
 def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
@@ -40,12 +40,12 @@ def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
 
 
 def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
-    from tasks.infer import FlowPredictor
-    from tasks.pseudo_label import EnsemblePredictor
+    from distillflow.tasks.infer import load_model
+    from distillflow.tasks.pseudo_label import EnsemblePredictor
 
     if name == "ensemble":
         return EnsemblePredictor(paths, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
-    return FlowPredictor(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+    return load_model(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
 
 
 def member_summary(results: list[dict]) -> dict:
@@ -80,7 +80,7 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
     models it evaluates (:func:`orchestrator.resources.eval_resources`), so a GPU cluster evaluates on a GPU, not on
     the driver's node; the driver writes the cache and the figure as each task returns.
     """
-    from orchestrator.resources import eval_resources
+    from distillflow.orchestrator.resources import eval_resources
 
     t_start = time.perf_counter()
     cache_path = run.path("eval", "cache.json")
@@ -122,11 +122,11 @@ def evaluate_models(cfg: Config, run: RunDirectory, board: ProgressBoard) -> tup
 def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: list[tuple[str, str, list[str]]]) -> dict:
     """Run the ``todo`` evaluations (cache key, model name, paths) of ``spec`` on this worker's device and draw the
     flow figure of every model. Returns {"results": {cache key: result}, "figure": PNG bytes}."""
-    from orchestrator.actors import _set_threads, assigned_device
-    from tasks.config import from_dict
-    from tasks.datasets import open_dataset
-    from tasks.evaluate import evaluate
-    from tasks.train import choose_device
+    from distillflow.orchestrator.actors import _set_threads, assigned_device
+    from distillflow.tasks.config import from_dict
+    from distillflow.tasks.datasets import open_dataset
+    from distillflow.tasks.evaluate import evaluate
+    from distillflow.tasks.train import choose_device
 
     _set_threads()
     cfg = from_dict(cfg_dict)
@@ -152,8 +152,8 @@ _evaluate_task_gpu = ray.remote(max_retries=1, num_gpus=1, max_calls=1)(_evaluat
 
 def figure_png(sample, predictors: dict) -> bytes:
     """PNG of frame 1, GT, each model's flow and the ensemble's confidence, side by side (Middlebury colour wheel)."""
-    from tasks.flow_io import encode_image
-    from tasks.flow_vis import flow_to_color, labelled_grid
+    from distillflow.tasks.flow_io import encode_image
+    from distillflow.tasks.flow_vis import flow_to_color, labelled_grid
 
     max_flow = None
     if sample.flow is not None:

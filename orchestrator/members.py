@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import json
 
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import Config
-from tasks.errors import ConfigError
-from tasks.stages import teacher_stage_hash
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import Config
+from distillflow.tasks.errors import ConfigError
+from distillflow.tasks.stages import teacher_stage_hash
 
 
 def teacher_init(cfg: Config, run: RunDirectory, *, warn=None) -> str | None:
@@ -46,7 +46,7 @@ def teacher_init(cfg: Config, run: RunDirectory, *, warn=None) -> str | None:
 def ensemble_members(cfg: Config, run: RunDirectory, *, allow_partial: bool) -> list[str]:
     """The last ``members_per_teacher`` checkpoints of every finished teacher (all of them must be, unless
     ``allow_partial``)."""
-    from tasks.train import read_state
+    from distillflow.tasks.train import read_state
 
     expected = teacher_stage_hash(cfg, init=teacher_init(cfg, run))
     members, missing = [], []

@@ -11,8 +11,8 @@ from typing import Callable
 
 import ray
 
-from tasks.config import Config
-from tasks.errors import ConfigError
+from distillflow.tasks.config import Config
+from distillflow.tasks.errors import ConfigError
 
 #: how often the nodes are looked at again while waiting for an autoscaling cluster
 POLL_S = 1.0

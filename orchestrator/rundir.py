@@ -27,11 +27,11 @@ from pathlib import Path
 import pyarrow.fs as pafs
 import yaml
 
-from tasks import checkpoint as ckpt
-from tasks.config import Config, config_hash, dump_yaml
-from tasks.errors import CheckpointError, ConfigError, DistillFlowError
-from tasks.io_atomic import is_temp_name
-from tasks.storage import RunFS, StorageNotFoundError, split_location
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import Config, config_hash, dump_yaml
+from distillflow.tasks.errors import CheckpointError, ConfigError, DistillFlowError
+from distillflow.tasks.io_atomic import is_temp_name
+from distillflow.tasks.storage import RunFS, StorageNotFoundError, split_location
 
 
 class RunDirectory:
@@ -91,7 +91,7 @@ class RunDirectory:
     def _check_config_yaml(self, recorded_hash: str) -> None:
         """Warn when RUN/config.yaml no longer hashes to RUN/config.hash (edited by hand, or damaged): the run goes
         on with the command's config, and that file is rewritten from it."""
-        from tasks.config import from_dict
+        from distillflow.tasks.config import from_dict
 
         location = self.path("config.yaml")
         try:
@@ -168,7 +168,7 @@ class RunDirectory:
     def retire_if_stale(self, folder: str | os.PathLike, expected_hash: str) -> None:
         """Move a stage folder trained with another config (or other inputs) aside, so it is retrained from
         scratch and nothing is lost."""
-        from tasks.train import read_state
+        from distillflow.tasks.train import read_state
 
         folder = self.fs.resolve(folder)
         state = read_state(folder)
@@ -221,13 +221,13 @@ class RunDirectory:
 
     # -- report ------------------------------------------------------------------------------------------------
     def write_report(self, report: dict) -> None:
-        from orchestrator.report import render_markdown
+        from distillflow.orchestrator.report import render_markdown
 
         self.write_text("report.json", json.dumps(report, indent=2))
         self.write_text("report.md", render_markdown(report))
 
     @staticmethod
     def format_results(report: dict) -> str:
-        from orchestrator.report import results_table
+        from distillflow.orchestrator.report import results_table
 
         return results_table(report)

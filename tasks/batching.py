@@ -23,8 +23,8 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from tasks.errors import DataError
-from tasks.sample import FlowDataset, FlowSample
+from distillflow.tasks.errors import DataError
+from distillflow.tasks.sample import FlowDataset, FlowSample
 
 
 class ConcatPairs(FlowDataset):
@@ -192,7 +192,7 @@ def _worker_init(_: int) -> None:
 
 
 #: what the fork server imports once, so that every worker it forks starts at once
-_PRELOAD = ["numpy", "cv2", "torch", "tasks.stages"]
+_PRELOAD = ["numpy", "cv2", "torch", "distillflow.tasks.stages"]
 
 
 def _worker_context() -> multiprocessing.context.BaseContext:

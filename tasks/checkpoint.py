@@ -32,8 +32,8 @@ import numpy as np
 import pyarrow.fs as pafs
 import torch
 
-from tasks.errors import CheckpointError
-from tasks.storage import RunFS, StorageNotFoundError, locate
+from distillflow.tasks.errors import CheckpointError
+from distillflow.tasks.storage import RunFS, StorageNotFoundError, locate
 
 FORMAT = "distillflow-ckpt-1"
 #: the first bytes of every torch.save archive (a zip file)
@@ -263,6 +263,11 @@ def _read_verified(fs: RunFS, location: str) -> bytes:
     except StorageNotFoundError as err:
         raise CheckpointError(f"checkpoint {location} does not exist; give the path of a ckpt-*.pt file (a run "
                               f"keeps them in RUN/teachers/t<i>/, RUN/student/ and RUN/finetune/)") from err
+    return verify_bytes(fs, location, data)
+
+
+def verify_bytes(fs: RunFS, location: str, data: bytes) -> bytes:
+    """``data`` (the bytes read from ``location``) when its sha256 matches the sidecar, else CheckpointError."""
     expected = _read_sidecar(fs, location)
     actual = hashlib.sha256(data).hexdigest()
     if actual != expected:
@@ -303,13 +308,32 @@ def copy_checkpoint(source: str | os.PathLike, dest: str | os.PathLike) -> str:
 def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | None = None) -> dict:
     """Check the sha256, then ``torch.load(weights_only=True)``; the returned dict also carries ``"path"``."""
     fs, location = locate(path, fs)
-    data = _read_verified(fs, location)
+    state = check_state(torch_load_bytes(_read_verified(fs, location), location, map_location=map_location),
+                        location)
+    state["path"] = location
+    return state
+
+
+def check_state(state, location: str) -> dict:
+    """``state`` when it is a complete distillflow checkpoint, else CheckpointError naming ``location``."""
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"{location} is not a distillflow checkpoint (format {found!r}, expected "
+                              f"{FORMAT!r})")
+    missing = [key for key in _REQUIRED if key not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {location} lacks {missing}; it was not written by save_checkpoint")
+    return state
+
+
+def torch_load_bytes(data: bytes, location: str, *, map_location="cpu"):
+    """``torch.load(weights_only=True)`` of a file's bytes; every failure is a CheckpointError naming the file."""
     if data[:4] != ZIP_MAGIC:
-        raise CheckpointError(f"checkpoint {location} is not a PyTorch checkpoint archive (its first bytes are "
+        raise CheckpointError(f"{location} is not a PyTorch checkpoint archive (its first bytes are "
                               f"{data[:8]!r}, not the zip signature b'PK\\x03\\x04' of torch.save): the file is "
-                              f"damaged or not a checkpoint; give a ckpt-*.pt written by distillflow")
+                              f"damaged or not a checkpoint; give a ckpt-*.pt or model.pt written by distillflow")
     try:
-        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+        return torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         culprit = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
         if culprit is None:
@@ -322,15 +346,6 @@ def load_checkpoint(path: str | os.PathLike, *, map_location="cpu", fs: RunFS | 
     except Exception as err:  # torch raises RuntimeError/EOFError/ValueError/... for a damaged archive
         raise CheckpointError(f"checkpoint {location} cannot be read by torch.load ({type(err).__name__}: "
                               f"{_torch_detail(err)}); delete it to fall back to an older checkpoint") from err
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"{location} is not a distillflow checkpoint (format {found!r}, expected "
-                              f"{FORMAT!r})")
-    missing = [key for key in _REQUIRED if key not in state]
-    if missing:
-        raise CheckpointError(f"checkpoint {location} lacks {missing}; it was not written by save_checkpoint")
-    state["path"] = location
-    return state
 
 
 def _torch_detail(err: BaseException) -> str:
@@ -391,16 +406,21 @@ def load_model_weights(path: str | os.PathLike, *, map_location="cpu",
                        fs: RunFS | None = None) -> tuple[dict, dict]:
     """``(model state_dict, extra)`` of a verified checkpoint, for inference and as a student's starting point."""
     state = load_checkpoint(path, map_location=map_location, fs=fs)
-    weights = state["model"] if isinstance(state["model"], dict) else {}
-    bad = [k for k, v in weights.items()
-           if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
-    if bad:
-        raise CheckpointError(f"checkpoint {state['path']} holds non-finite (NaN/Inf) weights in {len(bad)} "
-                              f"tensor(s), e.g. {bad[0]}: a model from it predicts NaN. Use an earlier checkpoint "
-                              f"of that run (training keeps the last finite weights in its newest checkpoints)")
+    check_finite(state["model"], state["path"])
     extra = dict(state["extra"] or {})
     extra.setdefault("step", state["step"])
     return state["model"], extra
+
+
+def check_finite(weights, location: str) -> None:
+    """CheckpointError naming ``location`` when a floating-point tensor of ``weights`` holds NaN/Inf."""
+    weights = weights if isinstance(weights, dict) else {}
+    bad = [k for k, v in weights.items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"checkpoint {location} holds non-finite (NaN/Inf) weights in {len(bad)} "
+                              f"tensor(s), e.g. {bad[0]}: a model from it predicts NaN. Use an earlier checkpoint "
+                              f"of that run (training keeps the last finite weights in its newest checkpoints)")
 
 
 def checkpoint_fingerprint(paths: Iterable[str | os.PathLike], *, fs: RunFS | None = None) -> str:

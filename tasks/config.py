@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from tasks.errors import ConfigError
+from distillflow.tasks.errors import ConfigError
 
 PHOTOMETRIC = ("census", "ssim", "brightness", "brightness+ssim")
 SCHEDULES = ("constant", "disrupted")

@@ -14,12 +14,12 @@ from typing import Callable, Iterable
 import cv2
 import numpy as np
 
-from tasks.errors import DataError
-from tasks.flow_io import flow_file_size, image_size, read_flo, read_image, read_kitti_flow, read_mask, read_pfm
-from tasks.io_atomic import is_temp_name
-from tasks.limits import check_frame_size
-from tasks.metrics import known_flow
-from tasks.sample import FlowDataset, FlowSample
+from distillflow.tasks.errors import DataError
+from distillflow.tasks.flow_io import flow_file_size, image_size, read_flo, read_image, read_kitti_flow, read_mask, read_pfm
+from distillflow.tasks.io_atomic import is_temp_name
+from distillflow.tasks.limits import check_frame_size
+from distillflow.tasks.metrics import known_flow
+from distillflow.tasks.sample import FlowDataset, FlowSample
 
 #: every dataset KIND that :func:`open_dataset` understands
 KINDS = (
@@ -669,7 +669,7 @@ class MotorcycleStereo(FlowDataset):
 
 def _synthetic(spec: DatasetSpec, name: str) -> FlowDataset:
     """The embedded synthetic generator (its options go to SyntheticScenes.from_options)."""
-    from tasks.synthetic import SyntheticScenes
+    from distillflow.tasks.synthetic import SyntheticScenes
 
     dataset = SyntheticScenes.from_options(dict(spec.options))
     if not getattr(dataset, "name", ""):  # keep the generator's own canonical name when it sets one

@@ -23,3 +23,7 @@ class CheckpointError(DistillFlowError):
 
 class NumericalError(DistillFlowError):
     """Training produced NaN/Inf and could not recover within the allowed retries."""
+
+
+class InputError(DataError, ValueError):
+    """A frame given to the Python API has a shape, dtype or value range it does not take."""

@@ -9,9 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tasks.errors import DataError
-from tasks.io_atomic import atomic_write_bytes
-from tasks.limits import check_frame_size
+from distillflow.tasks.errors import DataError
+from distillflow.tasks.io_atomic import atomic_write_bytes
+from distillflow.tasks.limits import check_frame_size
 
 #: first four bytes of a Middlebury .flo file, as a little-endian float32
 FLO_MAGIC = 202021.25

@@ -1,18 +1,29 @@
-"""Inference with a trained checkpoint: flow, and the model's own fw-bw occlusion / confidence."""
+"""Inference: :func:`load_model` and :class:`FlowModel`, the Python API (flow and the fw-bw confidence mask).
+
+    model = distillflow.load_model("runs/demo")     # a run directory, a stage folder, a ckpt-*.pt or a model.pt
+    flow = model.predict(img1, img2)                 # H×W×2 float32, pixels, img1 → img2
+
+Frames: NumPy arrays (OpenCV / PIL layout: H×W, H×W×1, H×W×3, or a batch B×H×W×C) or torch tensors (torchvision
+layout: H×W, C×H×W, B×C×H×W), uint8 / uint16, or float in [0, 1]; RGB, or BGR with ``bgr=True``; a grey frame is
+repeated into three channels. Anything else raises :class:`~distillflow.tasks.errors.InputError` saying what was
+given and what to pass instead (a float frame in 0..255 included: it would give wrong flows without a word).
+"""
 
 from __future__ import annotations
 
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from models import build_model
-from tasks import checkpoint as ckpt
-from tasks.errors import CheckpointError, DataError
-from tasks.occlusion import fb_occlusion
-from tasks.sample import FlowSample
-from tasks.train import choose_device, predict_pair
+from distillflow.models import build_model
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.errors import CheckpointError, DataError, InputError
+from distillflow.tasks.occlusion import fb_occlusion
+from distillflow.tasks.sample import FlowSample
+from distillflow.tasks.train import choose_device, predict_pair
 
 
 def to_tensor(img: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -23,6 +34,11 @@ def to_tensor(img: np.ndarray, device: torch.device) -> torch.Tensor:
 def load_flow_model(path: str | Path, *, device: torch.device) -> tuple[torch.nn.Module, dict]:
     """The network stored in a checkpoint (arch and width from its metadata), in eval mode on ``device``."""
     state_dict, extra = ckpt.load_model_weights(path)
+    return build_network(state_dict, extra, path=path, device=device)
+
+
+def build_network(state_dict: dict, extra: dict, *, path, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """The network ``extra`` names (arch, width) holding ``state_dict``, in eval mode on ``device``."""
     arch, width = extra.get("arch"), extra.get("width")
     if arch is None or width is None:
         raise CheckpointError(f"checkpoint {path} does not say which network it holds (no 'arch'/'width' in its "
@@ -39,31 +55,220 @@ def load_flow_model(path: str | Path, *, device: torch.device) -> tuple[torch.nn
     return model.to(device).eval(), extra
 
 
-class FlowPredictor:
-    """Callable on a :class:`FlowSample`: returns {"flow", "flow_bw", "occ", "occ_bw"} as NumPy arrays."""
 
-    def __init__(self, checkpoint: str | Path, *, device: str = "auto", alpha1: float = 0.01, alpha2: float = 0.5):
-        self.device = choose_device(device)
-        self.model, self.extra = load_flow_model(checkpoint, device=self.device)
-        self.input_norm = self.extra.get("input_norm", "unit")
+# ---------------------------------------------------------------------------------------------------------------
+# Which model a path names, and reading it
+
+#: a run directory's final model: the first of these stage folders that holds one
+RUN_STAGES = ("semi", "finetune", "student", "teachers/t0")
+
+
+def resolve_model_path(source: str | os.PathLike) -> str:
+    """The model file ``source`` names: itself when a file; in a stage folder its ``model.pt``, else its newest
+    valid checkpoint; in a run directory that of the first stage of :data:`RUN_STAGES` that has one."""
+    from distillflow.tasks.export import MODEL_FILE
+    from distillflow.tasks.storage import RunFS, locate
+
+    fs, location = locate(source)
+    if fs.is_file(location):
+        return location
+    if not fs.exists(location):
+        raise CheckpointError(f"{source} does not exist; give a run directory, a stage folder (RUN/student), a "
+                              f"ckpt-*.pt checkpoint or a model.pt file")
+    folder = RunFS.open(location)
+    is_run = folder.exists("config.yaml") or folder.exists("teachers")
+    for stage in RUN_STAGES if is_run else ("",):
+        sub = folder.sub(*stage.split("/")) if stage else folder
+        if not sub.exists(""):
+            continue
+        if sub.is_file(MODEL_FILE):
+            return sub.join(MODEL_FILE)
+        for _, path in reversed(ckpt.list_checkpoints(sub)):
+            if ckpt.verify_checkpoint(path, fs=sub):
+                return str(path)
+    looked = ", ".join(f"{location}/{s}/" for s in RUN_STAGES) if is_run else "a model.pt or ckpt-*.pt in it"
+    raise CheckpointError(f"{source} holds no model (looked for {looked}); finish a stage first, or give the "
+                          f"path of a checkpoint file")
+
+
+def read_model(source: str | os.PathLike) -> tuple[dict, dict]:
+    """``(state_dict, info)`` of the model ``source`` names (:func:`resolve_model_path`): a model.pt, checked
+    against the hash inside it, or a checkpoint, checked against its sidecar (one copied without its sidecar loads
+    with a warning). ``info``: arch, width, input_norm, alpha1, alpha2 and ``source`` (file, step, stage,
+    config_hash)."""
+    from distillflow.tasks.export import MODEL_FORMAT, check_model_record
+    from distillflow.tasks.storage import StorageNotFoundError, locate
+
+    fs, location = locate(resolve_model_path(source))
+    try:
+        data = fs.read_bytes(location)
+    except StorageNotFoundError as err:
+        raise CheckpointError(f"{location} does not exist; give a run directory, a checkpoint or a model.pt") from err
+    state = ckpt.torch_load_bytes(data, location)
+    fmt = state.get("format") if isinstance(state, dict) else None
+    if fmt == MODEL_FORMAT:
+        record = check_model_record(state, location)
+        ckpt.check_finite(record["model"], location)
+        info = {key: record[key] for key in ("arch", "width", "input_norm")}
+        info.update(alpha1=record.get("alpha1", 0.01), alpha2=record.get("alpha2", 0.5),
+                    source=dict(record.get("source") or {}, file=location))
+        return record["model"], info
+    if fs.exists(ckpt.sidecar_location(location)):
+        ckpt.verify_bytes(fs, location, data)
+    else:
+        warnings.warn(f"checkpoint {location} has no .sha256 sidecar, so its bytes were not checked against one "
+                      f"(copy the sidecar with it, or ship the model.pt of `distillflow export`, which carries "
+                      f"its own hash)", RuntimeWarning, stacklevel=3)
+    state = ckpt.check_state(state, location)
+    ckpt.check_finite(state["model"], location)
+    extra = dict(state["extra"] or {})
+    info = {"arch": extra.get("arch"), "width": extra.get("width"), "input_norm": extra.get("input_norm", "unit"),
+            "alpha1": 0.01, "alpha2": 0.5,
+            "source": {"file": location, "step": int(state["step"]), "stage": extra.get("stage"),
+                       "config_hash": extra.get("config_hash")}}
+    return state["model"], info
+
+
+def load_model(source: str | os.PathLike, *, device: str = "auto", alpha1: float | None = None,
+               alpha2: float | None = None) -> "FlowModel":
+    """The trained model ``source`` names, ready to :meth:`~FlowModel.predict`: a run directory (its final stage's
+    model), a stage folder, a ``ckpt-*.pt`` checkpoint or an exported ``model.pt``, as a local path or a URI.
+    ``alpha1``/``alpha2``: the fw-bw check's constants of the confidence mask (default: the model file's, else the
+    paper's 0.01 / 0.5)."""
+    state_dict, info = read_model(source)
+    network, _ = build_network(state_dict, info, path=info["source"]["file"], device=choose_device(device))
+    return FlowModel(network, info=info, alpha1=info["alpha1"] if alpha1 is None else alpha1,
+                     alpha2=info["alpha2"] if alpha2 is None else alpha2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The model and its input convention
+
+_NUMPY_SCALES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+#: how far outside [0, 1] a float frame may stray (resampling overshoot) before it is taken for 0..255 data
+FLOAT_SLACK = 0.01
+
+
+def _layout(shape: tuple, *, channels_last: bool) -> tuple[tuple, bool] | None:
+    """``(axes to add, batched)`` that bring a frame of ``shape`` to B×H×W×C (NumPy) or B×C×H×W (torch)."""
+    ndim, c = len(shape), (shape[-1] if channels_last else shape[-3] if len(shape) >= 3 else None)
+    if ndim == 2:
+        return ((0, 3) if channels_last else (0, 1)), False
+    if ndim == 3 and c in (1, 3):
+        return (0,), False
+    if ndim == 4 and c in (1, 3):
+        return (), True
+    return None
+
+
+def as_frames(img, name: str, *, bgr: bool = False) -> tuple[torch.Tensor, bool]:
+    """``(B×3×H×W float32 tensor in [0, 1] on the CPU or the tensor's device, batched)`` of one frame argument of
+    :meth:`FlowModel.predict` (see the module doc); InputError for anything it does not take."""
+    if not isinstance(img, (np.ndarray, torch.Tensor)):
+        if not hasattr(img, "__array_interface__"):
+            raise InputError(f"{name} is a {type(img).__name__}; pass a NumPy array (H×W×3, as OpenCV and PIL give) "
+                             f"or a torch tensor (3×H×W)")
+        img = np.asarray(img)  # a PIL image
+    from_torch = isinstance(img, torch.Tensor)
+    shape = tuple(img.shape)
+    layout = _layout(shape, channels_last=not from_torch)
+    if layout is None:
+        if from_torch:
+            hint = "; an H×W×3 tensor: pass img.permute(2, 0, 1)" if len(shape) == 3 and shape[-1] in (1, 3) else ""
+            raise InputError(f"{name} has shape {shape}; a torch frame is H×W, 1×H×W or 3×H×W, a batch B×1×H×W or "
+                             f"B×3×H×W{hint}")
+        raise InputError(f"{name} has shape {shape}; a NumPy frame is H×W, H×W×1 or H×W×3, a batch B×H×W×1 or "
+                         f"B×H×W×3 (a grey batch: add the channel axis, frames[..., None])")
+    axes, batched = layout
+    if from_torch:
+        t = img
+        for axis in axes:
+            t = t.unsqueeze(axis)
+        scale = 255.0 if t.dtype == torch.uint8 else None
+        if scale is None and not t.is_floating_point():
+            raise InputError(f"{name} has dtype {t.dtype}; pass uint8, or float frames in [0, 1]")
+    else:
+        scale = _NUMPY_SCALES.get(img.dtype)
+        if scale is None and img.dtype.kind != "f":
+            raise InputError(f"{name} has dtype {img.dtype}; pass uint8, uint16, or float frames in [0, 1]")
+        t = torch.from_numpy(np.ascontiguousarray(np.expand_dims(img, axes) if axes else img)).permute(0, 3, 1, 2)
+    t = t.float()
+    if scale is not None:
+        t = t / scale
+    else:
+        if not bool(torch.isfinite(t).all()):
+            raise InputError(f"{name} holds NaN or Inf values; pass finite frames")
+        low, high = float(t.min()), float(t.max())
+        if low < -FLOAT_SLACK or high > 1 + FLOAT_SLACK:
+            raise InputError(f"{name} is a float frame with values in [{low:g}, {high:g}], not [0, 1]; pass uint8 "
+                             f"frames as they are, or divide 0..255 floats by 255")
+        t = t.clamp(0.0, 1.0)
+    if t.shape[1] == 1:
+        t = t.expand(-1, 3, -1, -1)
+    elif bgr:
+        t = t.flip(1)
+    return t.contiguous(), batched
+
+
+class FlowModel:
+    """A trained flow network with its input convention: :meth:`predict` gives the flow of two frames (and the
+    fw-bw confidence mask); ``info`` says what it is (arch, width, input_norm, the source file and step)."""
+
+    def __init__(self, network: torch.nn.Module, *, info: dict, alpha1: float = 0.01, alpha2: float = 0.5):
+        self.network = network.eval()
+        self.info = info
+        self.input_norm = info.get("input_norm", "unit")
         self.alpha1, self.alpha2 = alpha1, alpha2
+        self.device = next(network.parameters()).device
+
+    def __repr__(self) -> str:
+        src = self.info.get("source", {})
+        return (f"FlowModel({self.info.get('arch')}, width={self.info.get('width')}, input_norm={self.input_norm!r}, "
+                f"step={src.get('step')}, file={src.get('file')!r}, device={self.device})")
 
     @torch.no_grad()
-    def predict(self, img1: np.ndarray, img2: np.ndarray) -> dict[str, np.ndarray]:
-        """Forward and backward flow of one pair at full resolution, and their fw-bw occlusion."""
+    def flows(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Forward and backward full-resolution flow of B×3×H×W frames in [0, 1], and their fw-bw occlusion maps
+        (B×1×H×W, 1 = occluded), on the model's device."""
+        if a.shape != b.shape:
+            raise InputError(f"the two frames have different shapes {tuple(a.shape)} and {tuple(b.shape)}; both "
+                             f"frames of a pair must have the same height and width (and batch size)")
+        min_size = getattr(self.network, "min_size", 1)
+        if min(a.shape[-2:]) < min_size:
+            raise InputError(f"frames of {a.shape[-1]}×{a.shape[-2]} are smaller than this network's minimum "
+                             f"side of {min_size} pixels; upscale the frames or use larger images")
+        fw, bw = predict_pair(self.network, a.to(self.device), b.to(self.device), input_norm=self.input_norm,
+                              both=True)
+        occ_fw, occ_bw = fb_occlusion(fw[0], bw[0], alpha1=self.alpha1, alpha2=self.alpha2)
+        return fw[0].float(), bw[0].float(), occ_fw, occ_bw
+
+    def predict(self, img1, img2, *, bgr: bool = False, return_confidence: bool = False):
+        """The forward flow img1 → img2 in pixels (x, y): H×W×2 float32 for NumPy frames (B×H×W×2 for a batch),
+        2×H×W (B×2×H×W) on the frames' device for torch frames. With ``return_confidence``, ``(flow, confidence)``:
+        True where the fw-bw check finds the flow consistent (the paper's M = 1 − O), H×W (B×H×W) bool."""
+        a, batched = as_frames(img1, "img1", bgr=bgr)
+        b, _ = as_frames(img2, "img2", bgr=bgr)
+        flow, _, occ, _ = self.flows(a, b)
+        confidence = occ[:, 0] < 0.5
+        if isinstance(img1, torch.Tensor):
+            flow, confidence = flow.to(img1.device), confidence.to(img1.device)
+        else:
+            flow, confidence = flow.permute(0, 2, 3, 1).cpu().numpy(), confidence.cpu().numpy()
+        if not batched:
+            flow, confidence = flow[0], confidence[0]
+        return (flow, confidence) if return_confidence else flow
+
+    def predict_both(self, img1: np.ndarray, img2: np.ndarray) -> dict[str, np.ndarray]:
+        """Forward and backward flow of one pair of H×W×3 frames at full resolution and their fw-bw occlusion:
+        {"flow", "flow_bw", "occ", "occ_bw"} as NumPy arrays (H×W×2 float32, H×W bool)."""
         if img1.shape != img2.shape:
             raise DataError(f"the two frames have different sizes {img1.shape[:2]} and {img2.shape[:2]}; "
                             f"both frames of a pair must have the same height and width")
-        min_size = getattr(self.model, "min_size", 1)
-        if min(img1.shape[:2]) < min_size:
-            raise DataError(f"frames of {img1.shape[1]}×{img1.shape[0]} are smaller than this network's minimum "
-                            f"side of {min_size} pixels; upscale the frames or use larger images")
-        a, b = to_tensor(img1, self.device), to_tensor(img2, self.device)
-        fw, bw = predict_pair(self.model, a, b, input_norm=self.input_norm, both=True)
-        occ_fw, occ_bw = fb_occlusion(fw[0], bw[0], alpha1=self.alpha1, alpha2=self.alpha2)
-        as_np = lambda t: t[0].permute(1, 2, 0).float().cpu().numpy()  # noqa: E731
-        return {"flow": as_np(fw[0]), "flow_bw": as_np(bw[0]),
-                "occ": as_np(occ_fw)[..., 0] > 0.5, "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
+        fw, bw, occ_fw, occ_bw = self.flows(as_frames(img1, "img1")[0], as_frames(img2, "img2")[0])
+        as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
+        return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
+                "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
 
     def __call__(self, sample: FlowSample) -> dict[str, np.ndarray]:
-        return self.predict(sample.img1, sample.img2)
+        """:meth:`predict_both` of a :class:`FlowSample` (what the evaluation calls)."""
+        return self.predict_both(sample.img1, sample.img2)

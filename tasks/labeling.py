@@ -7,11 +7,11 @@ import time
 from collections import defaultdict
 from typing import Sequence
 
-from tasks.config import Config, config_hash, from_dict
-from tasks.datasets import open_dataset
-from tasks.errors import DataError
-from tasks.pseudo_label import label_samples, load_members
-from tasks.train import choose_device
+from distillflow.tasks.config import Config, config_hash, from_dict
+from distillflow.tasks.datasets import open_dataset
+from distillflow.tasks.errors import DataError
+from distillflow.tasks.pseudo_label import label_samples, load_members
+from distillflow.tasks.train import choose_device
 
 
 def plan_shards(specs: Sequence[str], *, shard_size: int) -> list[list[list]]:
@@ -40,7 +40,7 @@ def plan_shards(specs: Sequence[str], *, shard_size: int) -> list[list[list]]:
 
 def member_name(location: str) -> str:
     """``t0/ckpt-00000100.pt`` for a member checkpoint (its teacher folder and file name; path or URI)."""
-    from tasks.storage import split_location
+    from distillflow.tasks.storage import split_location
 
     folder, name = split_location(location)
     return split_location(folder)[1] + "/" + name
@@ -59,7 +59,7 @@ def shard_metadata(cfg: Config, members: Sequence[str], fingerprint: str) -> dic
 def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence], out_path: str,
                 metadata: dict) -> dict:
     """Load the ensemble once, label ``items`` and write one Parquet shard atomically; returns its stats."""
-    from tasks.shards import write_shard
+    from distillflow.tasks.shards import write_shard
 
     t0 = time.perf_counter()
     cfg = from_dict(cfg_dict)

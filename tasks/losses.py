@@ -15,9 +15,9 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from models.warp import warp
-from tasks.errors import ConfigError
-from tasks.occlusion import ALPHA1, ALPHA2, confidence, fb_occlusion
+from distillflow.models.warp import warp
+from distillflow.tasks.errors import ConfigError
+from distillflow.tasks.occlusion import ALPHA1, ALPHA2, confidence, fb_occlusion
 
 ROBUST_EPS = 0.01
 ROBUST_Q = 0.4

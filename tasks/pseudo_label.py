@@ -13,10 +13,10 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from tasks.infer import load_flow_model, to_tensor
-from tasks.occlusion import fb_occlusion
-from tasks.sample import FlowSample
-from tasks.train import predict_pair
+from distillflow.tasks.infer import load_flow_model, to_tensor
+from distillflow.tasks.occlusion import fb_occlusion
+from distillflow.tasks.sample import FlowSample
+from distillflow.tasks.train import predict_pair
 
 
 #: the ensemble a ``reuse=True`` call loaded last in this process: (key, members); one ensemble at most
@@ -26,9 +26,9 @@ _REUSED: tuple[tuple, list] | None = None
 def _load_member(path: str | Path, *, device: torch.device) -> tuple[torch.nn.Module, dict]:
     """Like :func:`tasks.infer.load_flow_model`, but the network is built on the meta device and takes the checkpoint's
     tensors directly, skipping a random initialisation that would be overwritten anyway."""
-    from models import build_model
-    from tasks import checkpoint as ckpt
-    from tasks.errors import CheckpointError
+    from distillflow.models import build_model
+    from distillflow.tasks import checkpoint as ckpt
+    from distillflow.tasks.errors import CheckpointError
 
     state_dict, extra = ckpt.load_model_weights(path)
     arch, width = extra.get("arch"), extra.get("width")
@@ -56,8 +56,8 @@ def load_members(paths: Sequence[str | Path], *, device: torch.device,
     global _REUSED
     key = None
     if reuse and paths:
-        from tasks.checkpoint import checkpoint_fingerprint, verify_checkpoint
-        from tasks.errors import CheckpointError
+        from distillflow.tasks.checkpoint import checkpoint_fingerprint, verify_checkpoint
+        from distillflow.tasks.errors import CheckpointError
 
         try:
             key = (tuple(str(p) for p in paths), checkpoint_fingerprint(paths), str(device))

@@ -16,17 +16,17 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from tasks import losses
-from tasks.batching import ConcatPairs, collate, item_rng, sample_indices
-from tasks.config import AugmentConfig, Config, FinetuneConfig, TransformConfig, config_hash
-from tasks.datasets import open_dataset
-from tasks.errors import ConfigError, DataError
-from tasks.occlusion import fb_occlusion
-from tasks.train import (ALONE, Progress, Replicas, TrainResult, build_stage_model, choose_device,
-                         confidence_weighted_downsample,
-                         predict_pair, resize_to_at_least, seed_everything, train)
-from tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
-                              SuperpixelNoise, standard_augmentations)
+from distillflow.tasks import losses
+from distillflow.tasks.batching import ConcatPairs, collate, item_rng, sample_indices
+from distillflow.tasks.config import AugmentConfig, Config, FinetuneConfig, TransformConfig, config_hash
+from distillflow.tasks.datasets import open_dataset
+from distillflow.tasks.errors import ConfigError, DataError
+from distillflow.tasks.occlusion import fb_occlusion
+from distillflow.tasks.train import (ALONE, Progress, Replicas, TrainResult, build_stage_model, choose_device,
+                                     confidence_weighted_downsample,
+                                     predict_pair, resize_to_at_least, seed_everything, train)
+from distillflow.tasks.transforms import (ColorJitter, Compose, RandomAffine, RandomApply, RandomCrop, RandomDownscale,
+                                          SuperpixelNoise, standard_augmentations)
 
 
 def stage_augmentations(crop: tuple[int, int], aug: AugmentConfig) -> Compose:
@@ -95,7 +95,7 @@ def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None) -> str:
     """What a finished teacher must have been trained with to be reused: the teacher config and, when the teachers
     start from ``teacher.init_checkpoint``, that checkpoint's content (its sha256), not only its path. ``init``: where
     that checkpoint is read (a run's pinned copy of it; default the configured path)."""
-    from tasks.checkpoint import checkpoint_fingerprint
+    from distillflow.tasks.checkpoint import checkpoint_fingerprint
 
     base = config_hash(cfg, section="teacher")
     if not cfg.teacher.init_checkpoint:
@@ -105,7 +105,7 @@ def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None) -> str:
 
 def load_init_weights(cfg: Config, path: str | Path) -> dict:
     """The model weights of a verified checkpoint to start a stage from; its network must be the config's."""
-    from tasks.checkpoint import load_model_weights
+    from distillflow.tasks.checkpoint import load_model_weights
 
     state, extra = load_model_weights(path)
     want = (cfg.model.arch, float(cfg.model.width))
@@ -202,7 +202,7 @@ class ShardStream:
         return order, starts
 
     def _rows(self, shard: int) -> list[dict]:
-        from tasks.shards import FrameReader, read_shard, shard_rows
+        from distillflow.tasks.shards import FrameReader, read_shard, shard_rows
 
         if shard in self._kept:
             return self._kept[shard]
@@ -236,7 +236,7 @@ class ShardStream:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from tasks.storage import locate
+        from distillflow.tasks.storage import locate
 
         fs, location = locate(self.paths[shard])
         data = fs.read_bytes(location)

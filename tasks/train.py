@@ -20,12 +20,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models import build_model
-from tasks import checkpoint as ckpt
-from tasks.batching import batch_loader, default_loader_workers
-from tasks.config import Config, OptimConfig, StageConfig
-from tasks.errors import CheckpointError, NumericalError
-from tasks.storage import split_location
+from distillflow.models import build_model
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.batching import batch_loader, default_loader_workers
+from distillflow.tasks.config import Config, OptimConfig, StageConfig
+from distillflow.tasks.errors import CheckpointError, NumericalError
+from distillflow.tasks.storage import split_location
 
 #: how images enter the network: unsupervised stages use [0, 1]; supervised fine-tuning standardises per channel
 INPUT_NORMS = ("unit", "standardize")
@@ -38,7 +38,7 @@ def choose_device(name: str = "auto") -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        from tasks.errors import ConfigError
+        from distillflow.tasks.errors import ConfigError
 
         raise ConfigError(f"device = {name!r} but no CUDA device is visible; use device=auto or device=cpu")
     return torch.device(name)
@@ -172,7 +172,7 @@ def _params_finite(model: torch.nn.Module) -> bool:
 
 def _stage_fs(out_dir) -> "RunFS":
     """The stage folder as a RunFS (a local path, or any URI of :mod:`tasks.storage`)."""
-    from tasks.storage import RunFS
+    from distillflow.tasks.storage import RunFS
 
     return RunFS.open(out_dir)
 
@@ -184,7 +184,7 @@ def _write_state(fs, state: dict) -> None:
 def _remove_temp_files(fs) -> None:
     """Delete the temp files of atomic writes a killed process left in a stage folder (one trainer owns a folder;
     readers never look at temp names, so this only frees the space)."""
-    from tasks.io_atomic import is_temp_name
+    from distillflow.tasks.io_atomic import is_temp_name
 
     local = fs.local_path()
     if local is not None:
@@ -197,7 +197,7 @@ def _remove_temp_files(fs) -> None:
 def read_state(out_dir, *, warn: Callable[[str], None] | None = None) -> dict | None:
     """The stage's ``state.json`` (step, steps, finished, config_hash), or None when absent or unreadable (``warn``
     names a damaged one: the stage is then judged from its checkpoints alone)."""
-    from tasks.storage import StorageNotFoundError
+    from distillflow.tasks.storage import StorageNotFoundError
 
     fs = _stage_fs(out_dir)
     try:

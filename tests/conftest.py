@@ -14,7 +14,7 @@ import pytest
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-import tasks  # noqa: E402,F401  (sets MKL_CBWR before torch loads MKL: results equal across processes)
+from distillflow import tasks  # noqa: E402,F401  (sets MKL_CBWR before torch loads MKL: results equal across processes)
 
 
 def _free_port() -> int:
@@ -52,7 +52,7 @@ def ray_session():
     """One local Ray for the whole test session: 2 CPUs, bound to 127.0.0.1, no dashboard."""
     import ray
 
-    from orchestrator.actors import init_ray
+    from distillflow.orchestrator.actors import init_ray
 
     init_ray(address=None, num_cpus=2)  # the project's own local start: loopback only, no dashboard
     yield ray

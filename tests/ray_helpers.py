@@ -29,7 +29,7 @@ def start_cli(*args: str, env: dict | None = None, log_dir: Path | None = None) 
     """Start ``python -m orchestrator ARGS`` as the leader of a new session (its local Ray joins that session)."""
     out = open(log_dir / "stdout.txt", "ab") if log_dir else subprocess.DEVNULL
     err = open(log_dir / "stderr.txt", "ab") if log_dir else subprocess.DEVNULL
-    return subprocess.Popen([PYTHON, "-m", "orchestrator", *args], cwd=REPO, env=env or subprocess_env(),
+    return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
                             stdout=out, stderr=err, start_new_session=True)
 
 

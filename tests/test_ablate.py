@@ -10,9 +10,9 @@ import pytest
 import torch
 import yaml
 
-from orchestrator.ablate import ROWS
-from orchestrator.cli import main as cli
-from tasks import checkpoint as ckpt
+from distillflow.orchestrator.ablate import ROWS
+from distillflow.orchestrator.cli import main as cli
+from distillflow.tasks import checkpoint as ckpt
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 

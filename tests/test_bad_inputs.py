@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import torch
 
-from models import build_model
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import load_config
-from tasks.datasets import KINDS, check_dataset, open_dataset
-from tasks.errors import ConfigError, DataError
-from tasks.flow_io import flow_file_size, read_flo, read_image, read_kitti_flow
-from tasks.infer import FlowPredictor
+from distillflow.models import build_model
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import load_config
+from distillflow.tasks.datasets import KINDS, check_dataset, open_dataset
+from distillflow.tasks.errors import ConfigError, DataError
+from distillflow.tasks.flow_io import flow_file_size, read_flo, read_image, read_kitti_flow
+from distillflow.tasks.infer import load_model
 from tests.ray_helpers import PYTHON, REPO, subprocess_env
 
 H, W = 48, 64
@@ -94,8 +94,8 @@ def inputs(tmp_path_factory):
 
 def test_pair_of_different_sizes(inputs):
     """Frames of 48×64 and 40×64: infer's predictor and the frames: dataset (load and header check) name both."""
-    predictor = FlowPredictor(inputs.checkpoint, device="cpu")
-    with pytest.raises(DataError, match="different sizes"):
+    predictor = load_model(inputs.checkpoint, device="cpu")
+    with pytest.raises(DataError, match="different (sizes|shapes)"):
         predictor.predict(read_image(inputs.a), read_image(inputs.short))
     spec = f"frames:{inputs.frames_sizes}"
     for check in (check_dataset, lambda s: open_dataset(s)[1]):
@@ -141,7 +141,7 @@ def test_empty_dataset_folder_and_unknown_kind(inputs):
 
 
 def test_images_smaller_than_the_network_minimum(inputs):
-    predictor = FlowPredictor(inputs.checkpoint, device="cpu")
+    predictor = load_model(inputs.checkpoint, device="cpu")
     with pytest.raises(DataError, match=r"16×16 are smaller than this network's minimum side of 32"):
         predictor.predict(read_image(inputs.small1), read_image(inputs.small2))
 
@@ -221,7 +221,7 @@ def cli_results(inputs):
     argvs["debug"] = ["--debug", "eval", "--dataset", "nosuch:/data", "--method", "zero"]
     results, names = {}, list(argvs)
     for start in range(0, len(names), 4):
-        procs = {n: subprocess.Popen([PYTHON, "-m", "orchestrator", *argvs[n]], cwd=REPO, env=subprocess_env(),
+        procs = {n: subprocess.Popen([PYTHON, "-m", "distillflow", *argvs[n]], cwd=REPO, env=subprocess_env(),
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                  for n in names[start:start + 4]}
         for n, proc in procs.items():

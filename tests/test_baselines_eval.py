@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.baselines import METHODS, classical_flow
-from tasks.datasets import open_dataset
-from tasks.errors import ConfigError, DataError
-from tasks.evaluate import evaluate, evaluate_method, format_table
-from tasks.sample import FlowDataset, FlowSample
+from distillflow.tasks.baselines import METHODS, classical_flow
+from distillflow.tasks.datasets import open_dataset
+from distillflow.tasks.errors import ConfigError, DataError
+from distillflow.tasks.evaluate import evaluate, evaluate_method, format_table
+from distillflow.tasks.sample import FlowDataset, FlowSample
 
 # shared/data/README.md: EPE over valid pixels, OpenCV 5.1 on grey frames: (zero, DIS medium, Farneback)
 REFERENCE = {
@@ -194,8 +194,8 @@ def test_farneback_on_two_real_pairs(real_data):
 
 
 def test_teachers_row_is_mean_and_std_over_the_members():
-    from orchestrator.evaluation import member_summary
-    from orchestrator.report import _rows
+    from distillflow.orchestrator.evaluation import member_summary
+    from distillflow.orchestrator.report import _rows
 
     members = [{"mean": {"epe_all": v, "epe_occ": None if k == 0 else 2.0 * v}} for k, v in enumerate([1.0, 2.0, 3.0])]
     row = member_summary(members)

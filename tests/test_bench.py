@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import benchmarks as bm
+from distillflow import benchmarks as bm
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,9 +94,9 @@ def test_conv_flops_rejects_bad_groups():
 
 @pytest.mark.parametrize("arch", ["irr_pwc", "pwc"])
 def test_fast_member_load_equals_load_flow_model_and_reuse_still_verifies(tmp_path, arch):
-    from tasks.errors import CheckpointError
-    from tasks.infer import load_flow_model
-    from tasks.pseudo_label import forget_reused_members, load_members
+    from distillflow.tasks.errors import CheckpointError
+    from distillflow.tasks.infer import load_flow_model
+    from distillflow.tasks.pseudo_label import forget_reused_members, load_members
 
     cpu = torch.device("cpu")
     paths = bm.make_checkpoints(tmp_path, teachers=1, members_per_teacher=2, width=0.25, arch=arch)
@@ -156,7 +156,7 @@ def test_check_target_and_summary():
 def quick_report():
     env = dict(os.environ, OMP_NUM_THREADS="1", RAY_USAGE_STATS_ENABLED="0")
     env.pop("RAY_ADDRESS", None)
-    proc = subprocess.run([sys.executable, "-m", "orchestrator", "bench", "--json", "--quick"], cwd=REPO, env=env,
+    proc = subprocess.run([sys.executable, "-m", "distillflow", "bench", "--json", "--quick"], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout)  # exactly one JSON object on stdout: progress and Ray logs went to stderr
@@ -220,7 +220,7 @@ def test_quick_bench_exactness_and_targets(quick_report):
 
 def test_gpu_smoke_skips_cleanly_without_cuda(capfd):
     """`distillflow bench --gpu-smoke` on a machine without CUDA: exit code 0 and one JSON object naming why."""
-    from orchestrator.cli import main as cli
+    from distillflow.orchestrator.cli import main as cli
 
     if torch.cuda.is_available():
         pytest.skip("CUDA is here: the smoke run itself runs (minutes), not its skip")
@@ -233,7 +233,7 @@ def test_gpu_smoke_skips_cleanly_without_cuda(capfd):
 def test_gpu_smoke_checks_run_end_to_end_at_tiny_sizes_on_cpu(tmp_path):
     """The smoke checks' own code, CPU against CPU at tiny sizes: every check reports its figures and passes
     (parity 0, the resume bitwise, the optimiser state on the device it was loaded to)."""
-    from benchmarks import gpu_smoke
+    from distillflow.benchmarks import gpu_smoke
 
     cpu = torch.device("cpu")
     settings = bm.bench_settings(quick=True, device=cpu)

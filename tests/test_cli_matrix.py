@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-from models import build_model
-from orchestrator import actors, cli
-from tasks import checkpoint as ckpt
-from tasks.config import ARCHS as CONFIG_ARCHS
-from tasks.limits import MIN_SIDE
+from distillflow.models import build_model
+from distillflow.orchestrator import actors, cli
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import ARCHS as CONFIG_ARCHS
+from distillflow.tasks.limits import MIN_SIDE
 
 H, W = 48, 64
 
@@ -202,8 +202,8 @@ def _cases(ns) -> dict:
     cases["eval-checkpoint-too-small"] = (evaluate(f"middlebury:{ns.mb_small}", "--checkpoint", ns.checkpoint),
                                           ["frame10.png", "16×12", "minimum side"])
     cases["eval-dis-1x1"] = (evaluate(f"middlebury:{ns.mb_tiny}", "--method", "dis"), ["1×1", "minimum side"])
-    cases["eval-checkpoint-is-a-folder"] = (evaluate("synthetic?n=1&size=64x96", "--checkpoint", str(ns.ckpt_dir)),
-                                            [str(ns.ckpt_dir), "is a folder", "ckpt-00000001.pt"])
+    cases["eval-checkpoint-folder-without-model"] = (
+        evaluate("synthetic?n=1&size=64x96", "--checkpoint", str(ns.outdir)), [str(ns.outdir), "holds no model"])
     cases["eval-checkpoint-unknown-arch"] = (evaluate("synthetic?n=1&size=64x96", "--checkpoint", ns.ckpt_arch),
                                              [ns.ckpt_arch, "'resnet9000'"])
     cases["eval-unlabelled"] = (evaluate(f"frames:{ns.frames}"), ["no ground truth"])
@@ -211,8 +211,8 @@ def _cases(ns) -> dict:
     cases["infer-zero-byte-frame"] = (infer(ns.zero, ns.b, out), [str(ns.zero), "empty (0 bytes)"])
     cases["infer-too-small"] = (infer(ns.small1, ns.small2, out), [str(ns.small1), "16×12", "minimum side"])
     cases["infer-too-large"] = (infer(ns.huge1, ns.huge2, out), [str(ns.huge1), "20000×20000", "limit"])
-    cases["infer-checkpoint-is-a-folder"] = (infer(ns.a, ns.b, out, checkpoint=ns.ckpt_dir),
-                                             [str(ns.ckpt_dir), "is a folder", "ckpt-00000001.pt"])
+    cases["infer-checkpoint-folder-without-model"] = (infer(ns.a, ns.b, out, checkpoint=ns.outdir),
+                                                      [str(ns.outdir), "holds no model"])
     cases["infer-checkpoint-missing"] = (infer(ns.a, ns.b, out, checkpoint=ns.root / "nope.pt"),
                                          [str(ns.root / "nope.pt"), "does not exist", "ckpt-*.pt"])
     cases["infer-checkpoint-unknown-arch"] = (infer(ns.a, ns.b, out, checkpoint=ns.ckpt_arch),
@@ -281,14 +281,14 @@ def test_every_bad_input_is_one_paragraph_before_ray_and_writes_nothing(matrix, 
 
 
 def test_config_knows_every_network():
-    """tasks.config checks model.arch against models.ARCHS without importing torch: the two lists agree."""
-    from models import ARCHS
+    """distillflow.tasks.config checks model.arch against models.ARCHS without importing torch: the two lists agree."""
+    from distillflow.models import ARCHS
 
     assert tuple(CONFIG_ARCHS) == tuple(ARCHS)
 
 
 def test_limits_min_side_covers_every_network():
     """MIN_SIDE is at least every network's own minimum, so a frame the check lets through builds a pyramid."""
-    from models import ARCHS, build_model
+    from distillflow.models import ARCHS, build_model
 
     assert all(build_model(a, width=0.25).min_size <= MIN_SIDE for a in ARCHS)

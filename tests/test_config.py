@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from tasks.config import PRESETS, config_hash, dump_yaml, from_dict, load_config, to_dict
-from tasks.errors import ConfigError
+from distillflow.tasks.config import PRESETS, config_hash, dump_yaml, from_dict, load_config, to_dict
+from distillflow.tasks.errors import ConfigError
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))

@@ -23,13 +23,13 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from orchestrator import actors, ddp, driver
-from orchestrator.progress import ProgressBoard
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import load_config
-from tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
-from tasks.train import Replicas, read_state
+from distillflow.orchestrator import actors, ddp, driver
+from distillflow.orchestrator.progress import ProgressBoard
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import load_config
+from distillflow.tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
+from distillflow.tasks.train import Replicas, read_state
 from tests.ray_helpers import wait_for
 
 pytestmark = pytest.mark.ray
@@ -192,7 +192,7 @@ def test_a_workers_own_error_reaches_the_user_unwrapped():
     from ray.exceptions import RayTaskError
     from ray.train.v2.api.exceptions import WorkerGroupError
 
-    from tasks.errors import NumericalError
+    from distillflow.tasks.errors import NumericalError
 
     own = NumericalError("teacher: 5 consecutive steps gave NaN/Inf")
     wrapped = RayTaskError("train_fn", "remote traceback", own)
@@ -202,8 +202,8 @@ def test_a_workers_own_error_reaches_the_user_unwrapped():
 
 
 def test_workers_must_split_the_global_batch_and_do_not_change_the_stage_hash():
-    from tasks.config import config_hash
-    from tasks.errors import ConfigError
+    from distillflow.tasks.config import config_hash
+    from distillflow.tasks.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"teacher\.workers"):
         load_config(preset="tiny", overrides=["teacher.batch_size=2", "teacher.workers=3"])

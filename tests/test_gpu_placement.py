@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from orchestrator.resources import check_cluster_resources, gpu_workers_reusable, stage_requests
-from tasks.config import load_config
-from tasks.errors import ConfigError
+from distillflow.orchestrator.resources import check_cluster_resources, gpu_workers_reusable, stage_requests
+from distillflow.tasks.config import load_config
+from distillflow.tasks.errors import ConfigError
 from tests.ray_helpers import PYTHON, REPO, subprocess_env
 from tests.test_faults import OVERRIDES
 
@@ -23,8 +23,8 @@ pytestmark = pytest.mark.ray
 #: workers, so assigned_device shows which CUDA device a worker would take on a real GPU machine.
 PLACEMENT = r"""
 import json, ray, torch
-from orchestrator import actors
-from tasks.config import load_config, to_dict
+from distillflow.orchestrator import actors
+from distillflow.tasks.config import load_config, to_dict
 
 actors.init_ray(address=None, num_cpus=2, num_gpus=2)
 
@@ -122,7 +122,7 @@ def test_stage_requests_use_each_stage_s_own_resources():
 def test_cli_asking_for_missing_gpus_exits_with_the_message(ray_session, tmp_path, capsys):
     """`distillflow teachers --set teacher.num_gpus=1` on a Ray without GPUs ends with exit code 2 and the message
     (it used to wait forever)."""
-    from orchestrator.cli import main as cli
+    from distillflow.orchestrator.cli import main as cli
 
     code = cli(["teachers", "--preset", "tiny", "--run-dir", str(tmp_path / "run"), "--no-progress",
                 "--set", "teacher.num_gpus=1"])
@@ -137,7 +137,7 @@ def test_tiny_pipeline_with_fractional_gpus_finishes_on_cpu(tmp_path):
     run_dir = tmp_path / "run"
     sets = [*(o for o in OVERRIDES if o != "device=cpu"), "teacher.steps=4", "student.steps=4", "ray.num_gpus=1", "teacher.num_gpus=0.5",
             "labels.num_gpus=0.5", "student.num_gpus=1", "labels.shard_size=8"]  # one shard: one fresh GPU worker
-    proc = _run([PYTHON, "-m", "orchestrator", "run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress",
+    proc = _run([PYTHON, "-m", "distillflow", "run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress",
                  *[a for s in sets for a in ("--set", s)]], timeout=420)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((run_dir / "report.json").read_text())

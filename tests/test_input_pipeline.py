@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-import benchmarks as bm
-from tasks import checkpoint as ckpt
-from tasks.batching import WorkerLoader, batch_loader, default_loader_workers
-from tasks.config import config_hash, load_config
-from tasks.errors import ConfigError, DataError
-from tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
+from distillflow import benchmarks as bm
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.batching import WorkerLoader, batch_loader, default_loader_workers
+from distillflow.tasks.config import config_hash, load_config
+from distillflow.tasks.errors import ConfigError, DataError
+from distillflow.tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
 
 
 def _batches(make_batch, start, stop, workers):
@@ -143,7 +143,7 @@ def test_student_cache_mb_is_checked_and_not_hashed():
 def test_student_with_kept_rows_resumes_bitwise_and_equals_the_streaming_run(tmp_path, real_size_shard):
     """10 steps of 2 over 6 rows (3+ epochs, later ones from kept rows): stopped at 5 and resumed (its reader
     starts empty), it ends with the weights of the uninterrupted run, and of a run that streams every epoch."""
-    from tasks.stages import train_student
+    from distillflow.tasks.stages import train_student
 
     base = ["student.steps=10", "student.ckpt_every=4", "student.batch_size=2", "student.crop=[48, 64]",
             "student.transforms.superpixel_prob=1.0"]

@@ -6,23 +6,23 @@ import numpy as np
 import pytest
 import torch
 
-from tasks.errors import ConfigError
-from tasks.losses import (
-    PHOTOMETRIC_KINDS,
-    brightness_loss,
-    census_loss,
-    census_transform,
-    distillation_loss,
-    multiscale_teacher_loss,
-    occlusion_distillation_loss,
-    photometric_loss,
-    robust,
-    smoothness_loss,
-    soft_hamming,
-    ssim_loss,
-    supervised_loss,
-    teacher_loss,
-)
+from distillflow.tasks.errors import ConfigError
+from distillflow.tasks.losses import (
+                PHOTOMETRIC_KINDS,
+                brightness_loss,
+                census_loss,
+                census_transform,
+                distillation_loss,
+                multiscale_teacher_loss,
+                occlusion_distillation_loss,
+                photometric_loss,
+                robust,
+                smoothness_loss,
+                soft_hamming,
+                ssim_loss,
+                supervised_loss,
+                teacher_loss,
+            )
 
 B, H, W = 2, 8, 10
 PSI0 = 0.01 ** 0.4  # ψ(0)
@@ -431,7 +431,7 @@ def test_multiscale_teacher_loss_survives_tiny_coarse_levels(kind):
 
 
 def test_collapse_guard_drops_the_mask_of_an_all_occluded_sample():
-    from tasks.losses import guard_collapse, teacher_loss
+    from distillflow.tasks.losses import guard_collapse, teacher_loss
 
     occ = torch.zeros(2, 1, 8, 10)
     occ[0] = 1.0                      # sample 0: the fw-bw check says everything is occluded
@@ -464,7 +464,7 @@ def test_brightness_ssim_is_the_sum_of_both_losses():
 def test_coarse_student_targets_are_confidence_weighted():
     """A 2×2 block with flows 4, 4, 4 (confident) and 100 (unconfident) downsamples to 4·½ = 2 px at half resolution
     (an area average over all four would give 14.25·½); a block with one confident pixel of four is unconfident."""
-    from tasks.train import confidence_weighted_downsample
+    from distillflow.tasks.train import confidence_weighted_downsample
 
     flow = torch.full((1, 2, 2, 4), 4.0)
     flow[0, :, 1, 1] = 100.0

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-import models
-from models import ARCHS, PUBLISHED_PARAMS, build_model, count_parameters, resize_flow, warp
+from distillflow import models
+from distillflow.models import ARCHS, PUBLISHED_PARAMS, build_model, count_parameters, resize_flow, warp
 
 SMALL = 0.25  # width for the shape / gradient tests
 

@@ -11,13 +11,13 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from orchestrator.cli import main as cli
-from orchestrator.rundir import RunDirectory
-from tasks import checkpoint as ckpt
-from tasks.config import load_config
-from tasks.errors import ConfigError
-from tasks.stages import train_teacher
-from tasks.train import read_state
+from distillflow.orchestrator.cli import main as cli
+from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import load_config
+from distillflow.tasks.errors import ConfigError
+from distillflow.tasks.stages import train_teacher
+from distillflow.tasks.train import read_state
 
 
 def _s3_objects(fs: pafs.FileSystem, prefix: str) -> list[str]:

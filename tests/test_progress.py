@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from orchestrator.progress import ProgressBoard
+from distillflow.orchestrator.progress import ProgressBoard
 
 
 def test_rate_counts_from_the_first_report_of_a_queued_or_resumed_stage():

@@ -12,8 +12,8 @@ import pytest
 import ray
 import torch
 
-from tasks import REPRODUCIBLE_ENV
-from tasks.batching import WorkerLoader
+from distillflow.tasks import REPRODUCIBLE_ENV
+from distillflow.tasks.batching import WorkerLoader
 
 CHECK = "import os, sys; import orchestrator.cli; print(os.environ.get('MKL_CBWR'), 'torch' in sys.modules)"
 

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from tasks import checkpoint as ckpt
-from tasks.errors import CheckpointError, DataError
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.errors import CheckpointError, DataError
 from tests.ray_helpers import (PYTHON, REPO, kill_cli, listening_sockets, processes_mentioning, session_pids,
                                short_temp_dir, subprocess_env)
 
@@ -135,11 +135,11 @@ def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
     out = tmp_path / "out.flo"
     data = _middlebury(tmp_path / "mb")
     procs = {
-        "infer": subprocess.Popen([PYTHON, "-m", "orchestrator", "infer", "--checkpoint", str(evil), str(img1),
+        "infer": subprocess.Popen([PYTHON, "-m", "distillflow", "infer", "--checkpoint", str(evil), str(img1),
                                    str(img2), "-o", str(out), "--vis", str(tmp_path / "vis.png")],
                                   cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True),
-        "eval": subprocess.Popen([PYTHON, "-m", "orchestrator", "eval", "--dataset", f"middlebury:{data}",
+        "eval": subprocess.Popen([PYTHON, "-m", "distillflow", "eval", "--dataset", f"middlebury:{data}",
                                   "--checkpoint", str(evil), "--json"],
                                  cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True),
@@ -189,8 +189,8 @@ def test_student_stream_refuses_a_shard_that_differs_from_the_manifest(tmp_path)
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from tasks.shards import validate_shard, write_shard
-    from tasks.stages import ShardStream
+    from distillflow.tasks.shards import validate_shard, write_shard
+    from distillflow.tasks.stages import ShardStream
 
     path = tmp_path / "part-00000.parquet"
     genuine = write_shard(str(path), _shard_rows(1.0), metadata=META)
@@ -214,7 +214,7 @@ def test_student_stream_refuses_a_shard_that_differs_from_the_manifest(tmp_path)
 _RAY_PROBE = r'''
 import json, os, sys, time
 import ray
-from orchestrator.actors import init_ray
+from distillflow.orchestrator.actors import init_ray
 
 assert init_ray(address=None, num_cpus=1)
 

@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 import torch
 
-from models import build_model
-from orchestrator.cli import main as cli
-from tasks import checkpoint as ckpt
-from tasks.config import load_config
-from tasks.errors import ConfigError, NumericalError
-from tasks.flow_io import read_flo, read_image
-from tasks.metrics import occlusion_f1
-from tasks.pseudo_label import ensemble_predict
-from tasks.stages import TeacherObjective, open_training_data, teacher_stage_hash, train_teacher
-from tasks.synthetic import SyntheticScenes
-from tasks.train import build_stage_model, choose_device, seed_everything, train
+from distillflow.models import build_model
+from distillflow.orchestrator.cli import main as cli
+from distillflow.tasks import checkpoint as ckpt
+from distillflow.tasks.config import load_config
+from distillflow.tasks.errors import ConfigError, NumericalError
+from distillflow.tasks.flow_io import read_flo, read_image
+from distillflow.tasks.metrics import occlusion_f1
+from distillflow.tasks.pseudo_label import ensemble_predict
+from distillflow.tasks.stages import TeacherObjective, open_training_data, teacher_stage_hash, train_teacher
+from distillflow.tasks.synthetic import SyntheticScenes
+from distillflow.tasks.train import build_stage_model, choose_device, seed_everything, train
 
 #: ``device=cpu``: these tests promise bitwise-equal resumes, which CUDA's atomics-based backward kernels do not give
 TINY = ["train_data=[\"synthetic?split=train&n=6&size=64x96\"]", "teacher.steps=8", "teacher.ckpt_every=2",
@@ -215,10 +215,10 @@ def test_device_is_chosen_at_run_time():
 def test_teacher_learns_flow_below_zero_flow_on_the_held_out_split(tmp_path):
     """300 steps of stage 1 (about 100 s on one core) already beat zero flow on unseen scenes; an untrained network
     is worse than zero flow. Calibrated once: 3.18 px against zero flow's 3.40 (the demo trains longer)."""
-    from tasks.baselines import classical_flow
-    from tasks.datasets import open_dataset
-    from tasks.evaluate import evaluate
-    from tasks.infer import FlowPredictor
+    from distillflow.tasks.baselines import classical_flow
+    from distillflow.tasks.datasets import open_dataset
+    from distillflow.tasks.evaluate import evaluate
+    from distillflow.tasks.infer import load_model
 
     cfg = load_config(preset="tiny", overrides=[
         "train_data=[\"synthetic?split=train&n=64&size=64x96\"]", "teacher.steps=300", "teacher.ckpt_every=300",
@@ -226,5 +226,5 @@ def test_teacher_learns_flow_below_zero_flow_on_the_held_out_split(tmp_path):
     result = train_teacher(cfg, 0, tmp_path / "t0")
     held_out = open_dataset("synthetic?split=test&n=12&size=64x96")
     zero = evaluate(held_out, lambda s: classical_flow("zero", s.img1, s.img2), method="zero")["mean"]["epe_all"]
-    trained = evaluate(held_out, FlowPredictor(result.checkpoints[-1]), method="teacher")["mean"]["epe_all"]
+    trained = evaluate(held_out, load_model(result.checkpoints[-1]), method="teacher")["mean"]["epe_all"]
     assert trained < 0.98 * zero, (trained, zero)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from models import cost_volume, cost_volume_loop, num_displacements, warp
+from distillflow.models import cost_volume, cost_volume_loop, num_displacements, warp
 
 
 def np_bilinear_warp(img: np.ndarray, flow: np.ndarray) -> np.ndarray:

@@ -1,0 +1,49 @@
+"""DistillFlow: self-supervised optical flow learned by knowledge distillation, run as a Ray teacher-ensemble system.
+
+The Python API (no Ray needed)::
+
+    import distillflow
+    model = distillflow.load_model("runs/demo")          # a run directory, a checkpoint or an exported model.pt
+    flow = model.predict(img1, img2)                      # H×W×2 float32 NumPy array (a batch gives B×H×W×2)
+
+Subpackages, each one of the repository's top-level folders:
+
+- :mod:`distillflow.models`: the flow networks (torch only)
+- :mod:`distillflow.tasks`: everything a stage does in one process (data, losses, training, labelling, evaluation)
+- :mod:`distillflow.orchestrator`: the Ray side and the ``distillflow`` command
+- :mod:`distillflow.benchmarks`: ``distillflow bench``'s measurements
+
+Installed (wheel or editable) the subpackages live under ``distillflow``. In a source tree that was not installed
+(``ray job submit --working-dir .`` ships one) the folders sit beside this one, so the package's search path also
+names the tree's root: ``distillflow.models`` is then ``<root>/models``, the code that was submitted.
+"""
+
+from __future__ import annotations
+
+import os as _os
+
+__version__ = "0.2.0"
+
+_here = _os.path.dirname(_os.path.abspath(__file__))
+_root = _os.path.dirname(_here)
+if not _os.path.isdir(_os.path.join(_here, "tasks")) and _os.path.isfile(_os.path.join(_root, "tasks", "__init__.py")) \
+        and _os.path.isfile(_os.path.join(_root, "orchestrator", "__init__.py")):
+    __path__.append(_root)  # noqa: F821  (a source tree: distillflow.tasks is <root>/tasks)
+
+#: the names of the Python API, imported on first use (``import distillflow`` stays cheap for the command line)
+_API = {"load_model": "distillflow.tasks.infer", "FlowModel": "distillflow.tasks.infer",
+        "export_model": "distillflow.tasks.export", "load_config": "distillflow.tasks.config",
+        "DistillFlowError": "distillflow.tasks.errors", "ConfigError": "distillflow.tasks.errors"}
+
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name: str):
+    """Import an API name from its module on first use."""
+    if name in _API:
+        import importlib
+
+        value = getattr(importlib.import_module(_API[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'distillflow' has no attribute {name!r}")
