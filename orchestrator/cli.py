@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from distillflow.tasks.errors import DataError, DistillFlowError
+from distillflow.tasks.errors import ConfigError, DataError, DistillFlowError
 
 STAGES = ("teachers", "label", "student", "finetune")
 
@@ -68,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vis", metavar="OUT.png", help="also write the flow as a colour-wheel picture")
     p.add_argument("--confidence", metavar="OUT.png", help="also write the fw-bw confidence mask (white = confident)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+
+    p = sub.add_parser("export", help="a model file to ship: weights-only model.pt (and a torch.export program)")
+    p.add_argument("source", metavar="SOURCE", help="a run directory (its final model), a stage folder or a ckpt-*.pt")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.pt", help="the weights-only model file to write")
+    p.add_argument("--program", metavar="OUT.pt2", help="also write a torch.export program for one input size")
+    p.add_argument("--size", metavar="HxW", help="the program's input size, e.g. 384x1280 (with --program)")
+    p.add_argument("--batch", type=int, default=1, metavar="B", help="the program's batch size (default 1)")
 
     p = sub.add_parser("ablate", help="the paper's ablation in miniature (occlusion, smoothness, model and data "
                                       "distillation; census / SSIM / brightness), one run directory per row")
@@ -146,6 +153,38 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from distillflow.tasks.export import export_checkpoint, export_program
+    from distillflow.tasks.infer import load_model
+    from distillflow.tasks.preflight import check_outputs
+
+    local = {"-o": (args.output, (".pt",)), "--program": (args.program, (".pt2",))}
+    check_outputs(inputs=[args.source], outputs={flag: v for flag, v in local.items() if v[0] and "://" not in v[0]})
+    size = None
+    if args.program is not None or args.size is not None:
+        if args.program is None or args.size is None:
+            raise ConfigError("--program and --size go together: the program is exported for one input size, e.g. "
+                              "--program model.pt2 --size 384x1280")
+        size = parse_size(args.size, flag="--size")
+    written = export_checkpoint(args.source, args.output)
+    model = load_model(written, device="cpu")  # the file just written, read back and checked like a user's
+    print(f"wrote {written} ({model.info['arch']}, width {model.info['width']}, step "
+          f"{model.info['source'].get('step')} of {model.info['source'].get('path') or args.source})")
+    if size is not None:
+        program = export_program(model.network, args.program, input_norm=model.input_norm, height=size[0],
+                                 width=size[1], batch=args.batch)
+        print(f"wrote {program} (torch.export for {args.batch}×3×{size[0]}×{size[1]} images in [0, 1])")
+    return 0
+
+
+def parse_size(text: str, *, flag: str) -> tuple[int, int]:
+    """``HxW`` → (H, W), positive integers; ConfigError naming the flag otherwise."""
+    parts = text.lower().replace("×", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"{flag} {text!r} is not a size; give height x width in pixels, e.g. 384x1280")
+    return int(parts[0]), int(parts[1])
+
+
 def _cmd_pipeline(args: argparse.Namespace) -> int:
     from distillflow.orchestrator import driver
 
@@ -175,7 +214,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     return ablate.main(args)
 
 
-COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "bench": _cmd_bench, "run": _cmd_pipeline, "ablate": _cmd_ablate,
+COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "export": _cmd_export, "bench": _cmd_bench, "run": _cmd_pipeline,
+            "ablate": _cmd_ablate,
             **{s: _cmd_pipeline for s in STAGES}}
 
 

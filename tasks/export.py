@@ -86,9 +86,11 @@ def export_checkpoint(source: str | os.PathLike, dest: str | os.PathLike, *, alp
     from distillflow.tasks.infer import read_model
 
     state_dict, info = read_model(source)
+    origin = {k: v for k, v in info["source"].items() if k != "file"}
+    origin.setdefault("path", info["source"]["file"])  # a model.pt exported again keeps its checkpoint's path
     return save_model_file(dest, model_record(state_dict, arch=info["arch"], width=info["width"],
                                               input_norm=info["input_norm"], alpha1=alpha1, alpha2=alpha2,
-                                              source=info["source"]))
+                                              source=origin))
 
 
 class _ForwardFlow(torch.nn.Module):

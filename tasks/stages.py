@@ -117,6 +117,12 @@ def load_init_weights(cfg: Config, path: str | Path) -> dict:
     return state
 
 
+def model_extra(cfg: Config) -> dict:
+    """What every checkpoint of a stage says about its network: arch, width and the fw-bw check's α1, α2 (its
+    model.pt keeps them, so a shipped model's confidence mask is the run's)."""
+    return {"arch": cfg.model.arch, "width": cfg.model.width, "alpha1": cfg.alpha1, "alpha2": cfg.alpha2}
+
+
 def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | Path | None = None,
                   on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
                   warn: Callable[[str], None] | None = None, replicas: Replicas = ALONE) -> TrainResult:
@@ -127,7 +133,7 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | P
     model = build_stage_model(cfg)
     data = open_training_data(cfg.train_data)
     objective = TeacherObjective(cfg, data, seed=seed)
-    extra = {"arch": cfg.model.arch, "width": cfg.model.width, "config_hash": teacher_stage_hash(cfg, init=init),
+    extra = {**model_extra(cfg), "config_hash": teacher_stage_hash(cfg, init=init),
              "teacher": index, "seed": seed, "init_from": cfg.teacher.init_checkpoint}
     source = init or cfg.teacher.init_checkpoint
     init_state = load_init_weights(cfg, source) if cfg.teacher.init_checkpoint else None
@@ -350,7 +356,7 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
     init_state = load_init_weights(cfg, init_checkpoint) if init_checkpoint else None
     objective = StudentObjective(cfg, ShardStream(shard_paths, seed=seed, sha256=shard_sha256,
                                                       cache_mb=cfg.student.cache_mb), seed=seed)
-    extra = {"arch": cfg.model.arch, "width": cfg.model.width,
+    extra = {**model_extra(cfg),
              "config_hash": stage_hash or config_hash(cfg, section="student"),
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
     return train(objective, model, cfg.student, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
@@ -426,7 +432,7 @@ def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path
 
         stage = dataclasses.replace(stage, steps=cfg.finetune.semi_steps)
         objective.name = "semi"
-    extra = {"arch": cfg.model.arch, "width": cfg.model.width,
+    extra = {**model_extra(cfg),
              "config_hash": stage_hash or config_hash(cfg, section="finetune"), "seed": seed}
     return train(objective, model, stage, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)

@@ -323,6 +323,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer,
                                             scheduler=scheduler, extra=dict(extra, step=done_steps), keep=stage.keep)
                 checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
+                if done_steps >= total:
+                    write_stage_model(fs, model, extra, checkpoint=path, step=done_steps)
                 _write_state(fs, {"step": done_steps, "steps": total, "finished": done_steps >= total,
                                        "config_hash": extra.get("config_hash"), "stage": objective.name,
                                        "loss": _host(ema), "checkpoint": split_location(path)[1]})
@@ -340,6 +342,18 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints,
                        _host(ema if ema is not None else last_loss), t_end - t_start, prefetch.wait_s, skipped,
                        loop_s=t_end - (t_first or t_end), data_wait_first_s=prefetch.wait_first_s)
+
+
+def write_stage_model(fs, model: torch.nn.Module, extra: dict, *, checkpoint: str, step: int) -> str:
+    """The finished stage's weights-only ``model.pt`` beside its checkpoints (see :mod:`tasks.export`)."""
+    from distillflow.tasks.export import MODEL_FILE, model_record, save_model_file
+
+    record = model_record(model.state_dict(), arch=extra["arch"], width=extra["width"],
+                          input_norm=extra["input_norm"], alpha1=extra.get("alpha1", 0.01),
+                          alpha2=extra.get("alpha2", 0.5),
+                          source={"path": checkpoint, "step": step, "stage": extra.get("stage"),
+                                  "config_hash": extra.get("config_hash")})
+    return save_model_file(fs.join(MODEL_FILE), record)
 
 
 def _host(value: torch.Tensor | None) -> float | None:
