@@ -16,7 +16,8 @@ import ray
 
 from distillflow.tasks import REPRODUCIBLE_ENV
 
-#: how often Ray restarts a dead actor, and retries the call it was running (it then resumes from its checkpoint)
+#: how often Ray restarts a dead actor, and retries the call it was running (it then resumes from its checkpoint),
+#: when no config says: the stage actors get ray.max_failures (orchestrator.ddp.restarts)
 MAX_RESTARTS = 3
 
 

@@ -1,4 +1,5 @@
-"""The ``distillflow`` command line (DESIGN §3): run | teachers | label | student | finetune | eval | infer | bench."""
+"""The ``distillflow`` command line (DESIGN §3): run | teachers | label | student | finetune | eval | infer | export |
+ablate | bench | config. Each subcommand's help text lives in orchestrator/cli_help.py."""
 
 from __future__ import annotations
 
@@ -8,29 +9,102 @@ import json
 import os
 import sys
 
+from distillflow import __version__
+from distillflow.orchestrator.cli_help import MAIN_EPILOG, add_command
 from distillflow.tasks.errors import ConfigError, DataError, DistillFlowError
 
 STAGES = ("teachers", "label", "student", "finetune")
+#: the commands that take the pipeline's config flags
+PIPELINE = ("run", *STAGES, "ablate")
+
+#: the config flags that not every command taking config flags uses → the commands that use them; every other one
+#: refuses the flag by name (:func:`_check_flags`) instead of ignoring it. --preset, --config, --set, --data,
+#: --address and --num-cpus work on all of them.
+FLAG_USERS = {
+    "--eval": ("run", "ablate", "config"),
+    "--teachers": ("run", "teachers", "ablate", "config"),
+    "--allow-partial": ("run", "label"),
+    "--run-dir": PIPELINE,
+    "--force": PIPELINE,
+    "--no-progress": PIPELINE,
+}
+#: why a stage command refuses a flag (what the flag does where it is used, and what to do instead)
+FLAG_REASONS = {
+    "--eval": "it names the benchmarks the whole pipeline evaluates its models on, and one stage evaluates "
+              "nothing; evaluate a stage's model with `distillflow eval --dataset SPEC --checkpoint RUN/<stage>`",
+    "--teachers": "it sets how many teachers are trained; this command takes the teachers of the run directory's "
+                  "config (--set teacher.count=N would use only the first N of them)",
+    "--allow-partial": "it labels with the teachers finished so far; run `distillflow label --allow-partial "
+                       "--run-dir RUN` first, then this command",
+}
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=("tiny", "demo", "paper", "paper-sintel"), help="configuration preset (default: demo)")
+class _Refused(argparse.Action):
+    """A flag this command does not use: parsed, with its value, only to be refused by name (see _check_flags)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        namespace.refused_flags = [*getattr(namespace, "refused_flags", ()), self.option_strings[0]]
+
+
+def _offer(p: argparse.ArgumentParser, command: str, flag: str, **kwargs) -> None:
+    """Add ``flag`` where ``command`` uses it (FLAG_USERS), else a hidden flag that is refused, its value defaulted."""
+    if command in FLAG_USERS[flag]:
+        p.add_argument(flag, **kwargs)
+        return
+    takes_value = kwargs.get("action") != "store_true"
+    p.add_argument(flag, nargs="?" if takes_value else 0, action=_Refused, default=argparse.SUPPRESS,
+                   dest="refused_flags", help=argparse.SUPPRESS)
+    p.set_defaults(**{flag[2:].replace("-", "_"): kwargs.get("default")})
+
+
+def _add_config_args(p: argparse.ArgumentParser, command: str) -> None:
+    """The config flags of ``command``: each offered where the command uses it and refused elsewhere (FLAG_USERS)."""
+    p.set_defaults(refused_flags=())
+    p.add_argument("--preset", choices=("tiny", "demo", "paper", "paper-sintel"),
+                   help="configuration preset (default: demo" + (
+                       "; on an existing run directory: that run's config)" if command in STAGES else ")"))
     p.add_argument("--config", metavar="FILE", help="YAML config file (overrides the preset)")
-    p.add_argument("--run-dir", metavar="DIR", default=None,
-                   help="run directory, local path or pyarrow.fs URI such as s3://bucket/run (default: runs/<preset>)")
+    _offer(p, command, "--run-dir", metavar="DIR", default=None,
+           help="run directory, local path or pyarrow.fs URI such as s3://bucket/run (default: runs/<preset>)")
     p.add_argument("--data", metavar="SPEC", action="append", default=None,
                    help="unlabelled training data, repeatable (default: the synthetic training split)")
-    p.add_argument("--eval", metavar="SPEC", action="append", default=None,
-                   help="benchmark to evaluate on, repeatable (default: the synthetic held-out split)")
+    _offer(p, command, "--eval", metavar="SPEC", action="append", default=None,
+           help="benchmark to evaluate on, repeatable (default: the synthetic held-out split)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="config override, e.g. --set teacher.steps=200 (repeatable)")
-    p.add_argument("--teachers", type=int, metavar="N", help="number of teachers (a larger N trains only the new ones)")
-    p.add_argument("--allow-partial", action="store_true", help="label with the teachers finished so far")
-    p.add_argument("--force", action="store_true", help="reuse a run directory made with another config; with "
-                   "`label`, also rewrite valid shards of an older format in the current one")
+                   help="config override, e.g. --set teacher.steps=200 (repeatable; every key and its doc: "
+                        "distillflow config)")
+    _offer(p, command, "--teachers", type=int, metavar="N", default=None,
+           help="number of teachers (a larger N trains only the new ones)")
+    _offer(p, command, "--allow-partial", action="store_true", default=False,
+           help="label with the teachers finished so far")
+    _offer(p, command, "--force", action="store_true", default=False,
+           help="reuse a run directory made with another config" + (
+               "; also rewrite valid shards of an older format in the current one" if command == "label" else ""))
     p.add_argument("--address", help="Ray address to join (default: start a local Ray; 'auto' under ray job submit)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default from the config: 2)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
+    _offer(p, command, "--no-progress", action="store_true", default=False, help="no progress bars (log lines only)")
+
+
+def _and(words: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return " and ".join(words) if len(words) < 3 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def _check_flags(args: argparse.Namespace) -> None:
+    """Refuse the flags the command was given but does not use (FLAG_USERS), naming the commands that use them."""
+    refused = list(dict.fromkeys(getattr(args, "refused_flags", ())))
+    if not refused:
+        return
+    sentences = []
+    for flag in refused:
+        users = _and([f"`distillflow {c}`" for c in FLAG_USERS[flag] if c != "config"])
+        if args.command == "config":
+            why = ("`distillflow config` only prints a config and uses no run directory (to see a run's config with "
+                   "its docs, give its file: `distillflow config --config RUN/config.yaml`)")
+        else:
+            why = FLAG_REASONS[flag]
+        sentences.append(f"`distillflow {args.command}` does not use {flag}, only {users} do: {why}.")
+    raise ConfigError(f"{' '.join(sentences)} Drop {_and(refused)} from this command")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,30 +112,28 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="distillflow",
         description="Self-supervised optical flow by distillation (DistillFlow) on Ray: teachers → pseudo-labels → "
-                    "student → eval.")
+                    "student → eval.", epilog=MAIN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"distillflow {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of user errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    p = sub.add_parser("run", help="the whole pipeline (resumable): teachers → labels → student → (finetune) → eval")
-    _add_config_args(p)
-    for stage, text in (("teachers", "stage 1: train the teacher ensemble"),
-                        ("label", "pseudo-label the training data with the ensemble into Parquet shards"),
-                        ("student", "stage 2: train the student on the shards"),
-                        ("finetune", "optional supervised fine-tuning and semi-supervised distillation")):
-        _add_config_args(sub.add_parser(stage, help=text))
+    for command in ("run", *STAGES):
+        _add_config_args(add_command(sub, command), command)
 
-    p = sub.add_parser("eval", help="evaluate a checkpoint or a classical baseline on a labelled dataset")
+    p = add_command(sub, "eval")
     p.add_argument("--dataset", required=True, metavar="SPEC", help="e.g. middlebury:ROOT, sintel:ROOT?pass=clean")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--checkpoint", metavar="PATH", help="a distillflow checkpoint (ckpt-*.pt)")
+    g.add_argument("--checkpoint", metavar="PATH",
+                   help="the model: a run directory (its final model), a stage folder, a ckpt-*.pt or a model.pt")
     g.add_argument("--method", choices=("zero", "dis", "farneback"), help="a classical baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    p = sub.add_parser("infer", help="flow of one image pair with a checkpoint")
-    p.add_argument("--checkpoint", required=True, metavar="PATH")
+    p = add_command(sub, "infer")
+    p.add_argument("--checkpoint", required=True, metavar="PATH",
+                   help="the model: a run directory (its final model), a stage folder, a ckpt-*.pt or a model.pt")
     p.add_argument("img1")
     p.add_argument("img2")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.flo, or OUT.png for KITTI 16-bit flow")
@@ -69,24 +141,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--confidence", metavar="OUT.png", help="also write the fw-bw confidence mask (white = confident)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
 
-    p = sub.add_parser("export", help="a model file to ship: weights-only model.pt (and a torch.export program)")
+    p = add_command(sub, "export")
     p.add_argument("source", metavar="SOURCE", help="a run directory (its final model), a stage folder or a ckpt-*.pt")
     p.add_argument("-o", "--output", required=True, metavar="OUT.pt", help="the weights-only model file to write")
     p.add_argument("--program", metavar="OUT.pt2", help="also write a torch.export program for one input size")
     p.add_argument("--size", metavar="HxW", help="the program's input size, e.g. 384x1280 (with --program)")
     p.add_argument("--batch", type=int, default=1, metavar="B", help="the program's batch size (default 1)")
 
-    p = sub.add_parser("ablate", help="the paper's ablation in miniature (occlusion, smoothness, model and data "
-                                      "distillation; census / SSIM / brightness), one run directory per row")
-    _add_config_args(p)
+    _add_config_args(add_command(sub, "ablate"), "ablate")
 
-    p = sub.add_parser("bench", help="performance benchmarks (ratios measured in one run)")
+    p = add_command(sub, "bench")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run of every benchmark)")
     p.add_argument("--gpu-smoke", action="store_true",
                    help="the GPU smoke checks instead (CPU/CUDA parity, steps and memory at 320×896, checkpoint "
                         "round trip, Ray placement, the tiny pipeline on the GPU); skipped without CUDA")
+
+    _add_show_config_args(add_command(sub, "config"))
     return parser
+
+
+def _add_show_config_args(p: argparse.ArgumentParser) -> None:
+    """``distillflow config``: the flags that resolve a config, as ``run`` takes them, and --markdown; the flags of
+    a run directory are refused (FLAG_USERS)."""
+    p.set_defaults(refused_flags=())
+    p.add_argument("--preset", choices=("tiny", "demo", "paper", "paper-sintel"),
+                   help="configuration preset (default: demo, or the --config file's preset)")
+    p.add_argument("--config", metavar="FILE", help="YAML config file (overrides the preset)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="config override, e.g. --set teacher.steps=200 (repeatable)")
+    p.add_argument("--data", metavar="SPEC", action="append", default=None, help="as `distillflow run --data`")
+    p.add_argument("--eval", metavar="SPEC", action="append", default=None, help="as `distillflow run --eval`")
+    p.add_argument("--teachers", type=int, metavar="N", help="as `distillflow run --teachers`")
+    p.add_argument("--address", help="as `distillflow run --address`")
+    p.add_argument("--num-cpus", type=int, help="as `distillflow run --num-cpus`")
+    _offer(p, "config", "--run-dir", metavar="DIR", default=None)
+    for flag in ("--allow-partial", "--force", "--no-progress"):
+        _offer(p, "config", flag, action="store_true", default=False)
+    p.add_argument("--markdown", action="store_true",
+                   help="print the reference of every key (docs/config.md) instead of a config")
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -214,8 +307,32 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     return ablate.main(args)
 
 
+def _cmd_config(args: argparse.Namespace) -> int:
+    """Print the resolved config as commented YAML, or with --markdown the key reference; write nothing."""
+    from distillflow.tasks import config_docs
+
+    if args.markdown:
+        given = [flag for flag, value in (("--preset", args.preset), ("--config", args.config),
+                                          ("--set", args.overrides), ("--data", args.data), ("--eval", args.eval),
+                                          ("--teachers", args.teachers), ("--address", args.address),
+                                          ("--num-cpus", args.num_cpus)) if value not in (None, [])]
+        if given:
+            raise ConfigError(f"--markdown prints the reference of every preset's defaults, so it takes no "
+                              f"{_and(given)}; drop {'it' if len(given) == 1 else 'them'}, or drop --markdown to "
+                              f"print the config {'it makes' if len(given) == 1 else 'they make'}")
+        sys.stdout.write(config_docs.markdown_reference())
+        return 0
+    from distillflow.orchestrator.settings import resolve_config
+
+    cfg = resolve_config(args)
+    header = (f"distillflow config (preset {cfg.preset}): every key with its doc; docs/config.md has the reference. "
+              f"Pass this file to --config to use it.")
+    sys.stdout.write(config_docs.commented_yaml(cfg, header=header))
+    return 0
+
+
 COMMANDS = {"eval": _cmd_eval, "infer": _cmd_infer, "export": _cmd_export, "bench": _cmd_bench, "run": _cmd_pipeline,
-            "ablate": _cmd_ablate,
+            "ablate": _cmd_ablate, "config": _cmd_config,
             **{s: _cmd_pipeline for s in STAGES}}
 
 
@@ -224,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     args = build_parser().parse_args(argv)
     try:
+        _check_flags(args)
         return COMMANDS[args.command](args)
     except DistillFlowError as exc:
         if args.debug:

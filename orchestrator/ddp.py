@@ -11,7 +11,12 @@ loop, the progress board (one row per run) and the report do not change:
   samples and augmentation draws), the model wrapped in ``DistributedDataParallel`` (gradients averaged in
   backward), and a MIN all-reduce so that a NaN/Inf loss on any worker skips the step on all of them;
 - rank 0 alone writes the stage folder (the same full-state checkpoints with sha256 sidecars, keep-k,
-  ``state.json``): the run directory stays the one source of truth, and nothing is reported to Ray Train's storage;
+  ``state.json``, ``metrics.jsonl``): the run directory stays the one source of truth, and no checkpoint is
+  reported to Ray Train's storage;
+- every worker calls ``ray.train.report(line)`` at each line of the training curves (:mod:`tasks.curves`: Ray
+  Train v2's report is a barrier all workers must reach the same number of times; each reports its own share's
+  loss, rank 0's line also carries the validation); a ``UserCallback`` on Ray Train's controller relays rank 0's
+  metrics to the group actor (:meth:`_Group.train_reports`);
 - a killed worker fails the group: ``FailureConfig`` makes Ray Train start a new group, whose workers resume from
   the newest valid checkpoint; a rerun of the command, with any N dividing the batch, resumes the same way.
 """
@@ -28,25 +33,28 @@ import ray
 from distillflow.orchestrator import actors
 from distillflow.tasks.config import Config, to_dict
 
-#: how often Ray Train restarts a failed worker group of one stage (each restart resumes from the checkpoint)
-MAX_FAILURES = actors.MAX_RESTARTS
-
 
 def teacher_actor(cfg: Config, index: int, out_dir: str, init: str | None):
     """The actor that trains teacher ``index``: a TeacherActor, or a TeacherGroup when ``teacher.workers`` > 1."""
     if cfg.teacher.workers > 1:
-        return TeacherGroup.options(num_cpus=0).remote(to_dict(cfg), index, out_dir, init)
-    return actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus).remote(
-        to_dict(cfg), index, out_dir, init)
+        return TeacherGroup.options(num_cpus=0, **restarts(cfg)).remote(to_dict(cfg), index, out_dir, init)
+    return actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
+                                       **restarts(cfg)).remote(to_dict(cfg), index, out_dir, init)
 
 
 def student_actor(cfg: Config, *, workers: int, stage=None):
     """The actor that trains the student (``workers`` > 1: a StudentGroup) or fine-tunes it (always one actor), with
     the resources of ``stage`` (default the student's; the fine-tuning stages pass ``cfg.finetune``)."""
     if workers > 1:
-        return StudentGroup.options(num_cpus=0).remote(to_dict(cfg))
+        return StudentGroup.options(num_cpus=0, **restarts(cfg)).remote(to_dict(cfg))
     stage = stage or cfg.student
-    return actors.StudentActor.options(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus).remote(to_dict(cfg))
+    return actors.StudentActor.options(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus,
+                                       **restarts(cfg)).remote(to_dict(cfg))
+
+
+def restarts(cfg: Config) -> dict:
+    """A stage actor's restart options: ``ray.max_failures`` restarts, each retrying the running call."""
+    return {"max_restarts": cfg.ray.max_failures, "max_task_retries": cfg.ray.max_failures}
 
 
 def on_workers(workers: int) -> str:
@@ -68,6 +76,7 @@ class _Group(actors._StageActor):
         self._result: dict | None = None
         self._pids: dict[int, int] = {}
         self._pid_lock = threading.Lock()
+        self._reports = {"count": 0, "last": None}
 
     # called by the workers
     def post_progress(self, progress: dict) -> None:
@@ -81,6 +90,16 @@ class _Group(actors._StageActor):
         with self._lock:
             self._result = result
 
+    # called by Ray Train's controller (_report_relay)
+    def post_report(self, metrics: dict) -> None:
+        with self._lock:
+            self._reports = {"count": self._reports["count"] + 1, "last": metrics}
+
+    def train_reports(self) -> dict:
+        """{"count", "last"}: how many metrics reports Ray Train has taken from the workers, and rank 0's last."""
+        with self._lock:
+            return dict(self._reports)
+
     def register(self, rank: int, pid: int) -> None:
         with self._pid_lock:
             self._pids[rank] = pid
@@ -92,7 +111,7 @@ class _Group(actors._StageActor):
 
     def _fit(self, args: dict) -> dict:
         """Run the stage on ``workers`` DDP workers; the TrainResult (as a dict) rank 0 posted."""
-        from ray.train import FailureConfig, RunConfig, ScalingConfig
+        from ray.train import RunConfig, ScalingConfig
         from ray.train.torch import TorchConfig, TorchTrainer
 
         stage = getattr(self.cfg, self.stage)
@@ -109,25 +128,62 @@ class _Group(actors._StageActor):
                                          resources_per_worker=resources),
             run_config=RunConfig(name=f"distillflow-{self.stage}-{uuid.uuid4().hex[:8]}",
                                  storage_path=train_storage(args["out_dir"]),
-                                 failure_config=FailureConfig(max_failures=MAX_FAILURES)))
+                                 failure_config=failure_config(self.cfg),
+                                 callbacks=[_report_relay(ray.get_runtime_context().current_actor)]))
         outcome = trainer.fit()
         if outcome.error is not None:
-            raise _user_error(outcome.error) from outcome.error
+            raise _user_error(outcome.error, stage=self.stage, cfg=self.cfg) from outcome.error
         with self._lock:
             if self._result is None:
                 raise RuntimeError(f"the {self.stage} job of {stage.workers} workers ended without a result")
             return dict(self._result)
 
 
-def _user_error(error: BaseException) -> BaseException:
+def _report_relay(group):
+    """A Ray Train callback (run on its controller) that posts rank 0's metrics of every report to ``group``."""
+    from ray.train import UserCallback
+
+    class ReportRelay(UserCallback):
+        """Relays ``ray.train.report`` metrics to the group actor."""
+
+        def after_report(self, run_context, metrics, checkpoint):
+            group.post_report.remote(metrics[0] if metrics else {})
+
+    return ReportRelay()
+
+
+def failure_config(cfg: Config):
+    """Ray Train's failure policy, bounded by ``ray.max_failures`` for every kind of failure it retries: failed
+    workers, controller errors (a worker group that cannot start: Ray Train's default retries it for ever) and
+    preemptions."""
+    from ray.train import FailureConfig
+
+    n = cfg.ray.max_failures
+    return FailureConfig(max_failures=n, controller_failure_limit=n, max_preemption_failures=n)
+
+
+def _user_error(error: BaseException, *, stage: str = "", cfg: Config | None = None) -> BaseException:
     """The project's own error (DataError, NumericalError, OSError, ...) a worker raised, so the CLI prints its one
-    paragraph; else Ray Train's error as it is."""
-    from distillflow.tasks.errors import DistillFlowError
+    paragraph; a worker group that could not start, as a ConfigError naming the stage and what it asked; else Ray
+    Train's error as it is."""
+    from distillflow.tasks.errors import ConfigError, DistillFlowError
 
     for failure in (getattr(error, "worker_failures", None) or {}).values():
         cause = getattr(failure, "cause", None) or failure
         if isinstance(cause, (DistillFlowError, OSError)):
             return cause
+    controller = getattr(error, "controller_failure", None)
+    if cfg is not None and type(controller).__name__ in ("WorkerGroupStartupTimeoutError",
+                                                          "InsufficientClusterResourcesError"):
+        section = getattr(cfg, stage)
+        nodes = [dict(n.get("Resources", {})) for n in ray.nodes() if n.get("Alive")]
+        have = {k: sum(n.get(k, 0.0) for n in nodes) for k in ("CPU", "GPU")}
+        return ConfigError(
+            f"stage {stage}: Ray Train could not start its {section.workers} workers ({stage}.workers), each asking "
+            f"for {section.num_cpus:g} CPU and {section.num_gpus:g} GPU, in {cfg.ray.max_failures + 1} tries "
+            f"(ray.max_failures = {cfg.ray.max_failures}): the cluster has {len(nodes)} node(s) with "
+            f"{have['CPU']:g} CPU and {have['GPU']:g} GPU in all, part of it held by other stages. Lower "
+            f"{stage}.workers or its resources, or add nodes. [{str(controller).splitlines()[0][:200]}]")
     return error
 
 
@@ -186,6 +242,7 @@ def _worker_loop(config: dict) -> None:
     rank, size = context.get_world_rank(), context.get_world_size()
     group, args = config["group"], dict(config["args"])
     ray.get(group.register.remote(rank, os.getpid()))
+    _quiet_reports()
     cfg = from_dict(config["cfg"])
     stage = getattr(cfg, config["stage"])
     threads = max(1, int(round(stage.num_cpus)))
@@ -197,7 +254,8 @@ def _worker_loop(config: dict) -> None:
         cfg.device = str(device)
     else:
         cfg.device = "cpu"  # a worker that asked Ray for no GPU never takes one (as actors.assigned_device)
-    replicas = Replicas(rank=rank, size=size, wrap=_wrap_ddp, all_true=_all_true)
+    # every rank reports each line of the curves to Ray Train (a barrier: all must call it); rank 0 writes them
+    replicas = Replicas(rank=rank, size=size, wrap=_wrap_ddp, all_true=_all_true, report=ray.train.report)
     report = {}
     if rank == 0:
         report = {"on_progress": lambda p: group.post_progress.remote(asdict(p)),
@@ -211,6 +269,18 @@ def _worker_loop(config: dict) -> None:
                                shard_sha256=args["shard_sha256"], replicas=replicas, **report)
     if rank == 0:
         ray.get(group.post_result.remote(asdict(result)))
+
+
+def _quiet_reports() -> None:
+    """No INFO line on the console for each ``ray.train.report`` (Ray Train 2.60 logs every report of every worker,
+    metrics included, under its context module's file name); its warnings still show."""
+    import logging
+
+    try:
+        from ray.train.v2._internal.execution import context
+    except ImportError:  # another Ray Train layout: its own logging stays as it is
+        return
+    logging.getLogger(context.__file__).setLevel(logging.WARNING)
 
 
 def _wrap_ddp(model):

@@ -15,76 +15,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 
 import ray
-import yaml
 
 from distillflow.orchestrator import actors, ddp
 from distillflow.orchestrator.members import ensemble_members, teacher_init
 from distillflow.orchestrator.progress import ProgressBoard
 from distillflow.orchestrator.resources import check_cluster_resources, gpu_workers_reusable
 from distillflow.orchestrator.rundir import RunDirectory
+from distillflow.orchestrator.settings import existing_run_config, resolve_config, run_root  # noqa: F401 (API)
 from distillflow.tasks import checkpoint as ckpt
-from distillflow.tasks.config import Config, config_hash, load_config, to_dict
+from distillflow.tasks import guards
+from distillflow.tasks.config import Config, config_hash, to_dict
 from distillflow.tasks.errors import ConfigError, DataError
 from distillflow.tasks.preflight import check_inputs, init_teacher_index, preflight  # noqa: F401 (check_inputs: API)
+from distillflow.tasks.curves import read_metrics
+from distillflow.tasks.stages import student_loss_floor, teacher_stage_hash
 from distillflow.tasks.storage import RunFS
-from distillflow.tasks.stages import teacher_stage_hash
 
 MODELS = ("teacher0", "ensemble", "student", "finetuned")
-
-
-def run_root(args: argparse.Namespace, cfg: Config | None = None) -> str:
-    """The run directory of a pipeline command: --run-dir, else runs/<preset>."""
-    preset = cfg.preset if cfg is not None else (args.preset or "demo")
-    return args.run_dir or os.path.join("runs", preset)
-
-
-def existing_run_config(args: argparse.Namespace) -> dict | None:
-    """The config of an existing run directory (``RUN/config.yaml``, local or a URI such as ``s3://b/run``), for a
-    stage command given neither --preset nor --config: a stage continues the run it is pointed at, with that run's
-    config (its --set flags still apply). None when the directory holds no config yet."""
-    if args.command not in ("teachers", "label", "student", "finetune") or args.preset or args.config:
-        return None
-    location = RunDirectory.resolve_root(run_root(args))
-    try:
-        fs = RunFS.open(location)
-        if not fs.is_file("config.yaml"):
-            return None
-        text = fs.read_text("config.yaml")
-    except (OSError, DataError):
-        return None  # nothing readable there yet: the preset's defaults, and RunDirectory.open says what is wrong
-    where = fs.join("config.yaml")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{where} of the run directory is not valid YAML ({exc}): repair it, or pass --preset / "
-                          f"--config explicitly") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where} of the run directory should hold a mapping of sections, got "
-                          f"{type(data).__name__}: repair it, or pass --preset / --config explicitly")
-    return data
-
-
-def resolve_config(args: argparse.Namespace) -> Config:
-    """Preset ← --config ← --set overrides ← the dedicated flags (--data, --eval, --teachers, --address); a stage
-    command on an existing run directory starts from that run's config.yaml instead of the default preset."""
-    overrides = list(args.overrides)
-    if args.data:
-        overrides.append("train_data=" + json.dumps(args.data))
-    if args.eval:
-        overrides.append("eval_data=" + json.dumps(args.eval))
-    if args.teachers is not None:
-        overrides.append(f"teacher.count={args.teachers}")
-    if args.address:
-        overrides.append(f"ray.address={json.dumps(args.address)}")
-    if args.num_cpus is not None:
-        overrides.append(f"ray.num_cpus={args.num_cpus}")
-    if args.config:
-        return load_config(preset=args.preset, file=args.config, overrides=overrides)
-    return load_config(preset=args.preset, file_data=existing_run_config(args), overrides=overrides)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -103,6 +53,8 @@ def main(args: argparse.Namespace) -> int:
         if args.command == "run":
             report = run_pipeline(cfg, run, board, allow_partial=args.allow_partial)
             print(run.format_results(report))
+            for w in report["warnings"]:
+                print(f"warning: degenerate training: {w['message']}")
             print(f"report: {run.path('report.md')}")
         elif args.command == "teachers":
             print(json.dumps(stage_teachers(cfg, run, board), indent=2))
@@ -132,6 +84,7 @@ def run_pipeline(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow_
     report = {"preset": cfg.preset, "wall_s": round(time.perf_counter() - t0, 2), "stages": stages,
               "results": results, "config_hash": config_hash(cfg)}
     report["recomputed"] = _recomputed(stages)
+    report["warnings"] = [w for info in stages.values() if isinstance(info, dict) for w in info.get("warnings", [])]
     run.write_report(report)
     return report
 
@@ -256,7 +209,23 @@ def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
     """Train the missing or unfinished teachers in parallel; finished ones are reused."""
     launched = launch_teachers(cfg, run, board)
     collect_teachers(board, [("", launched)])
-    return launched[0]
+    info = launched[0]
+    warmup = int(round(cfg.teacher.warmup_fraction * cfg.teacher.steps))
+    findings = []
+    for i in range(cfg.teacher.count):
+        lines, stage = read_metrics(RunFS.open(run.teacher_dir(i))), f"teachers: t{i}"
+        findings += [guards.check_loss_fell(lines, stage=stage, warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop),
+                     guards.check_flow_collapsed(lines, stage=stage, min_flow_px=cfg.guards.min_flow_px)]
+    return _guarded(cfg, board, info, findings)
+
+
+def _guarded(cfg: Config, board: ProgressBoard, info: dict, findings: list) -> dict:
+    """``info`` with the stage's degenerate-training findings (tasks/guards.py) warned of and listed under
+    ``warnings``; raises when ``guards.on_degenerate`` is ``stop`` and there is one."""
+    found = [f for f in findings if f is not None]
+    if found:
+        info["warnings"] = guards.act(found, on_degenerate=cfg.guards.on_degenerate, warn=board.warn)
+    return info
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -321,15 +290,19 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
             for ref in done:
                 k = in_flight.pop(ref)
                 stats = ray.get(ref)
-                shards[k].update(status="done", sha256=stats["sha256"], rows=stats["rows"], bytes=stats["bytes"])
+                shards[k].update(status="done", sha256=stats["sha256"], rows=stats["rows"], bytes=stats["bytes"],
+                                 confident_fw=stats["confident_fw"], flow_px=stats["flow_px"])
                 run.write_manifest(folder, manifest)
                 board.advance(desc)
     finally:
         for ref in in_flight:
             ray.cancel(ref)
     board.finish(desc)
-    return {"shards": len(plan), "computed": len(todo), "reused": len(plan) - len(todo), "members": len(members),
+    info = {"shards": len(plan), "computed": len(todo), "reused": len(plan) - len(todo), "members": len(members),
             "fingerprint": fingerprint, "wall_s": round(time.perf_counter() - t0, 2)}
+    g = cfg.guards
+    return _guarded(cfg, board, info, [guards.check_label_flow(shards, stage=desc, min_flow_px=g.min_flow_px),
+                                       guards.check_confident_share(shards, stage=desc, margin=g.confident_margin)])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -376,7 +349,7 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     run.retire_if_stale(out, expected)
     status = _stage_status(out, expected, warn=lambda m: board.warn(f"student: {m}"))
     if status == "reused":
-        return {"status": "reused", "steps": cfg.student.steps}
+        return _guarded(cfg, board, {"status": "reused", "steps": cfg.student.steps}, _student_guards(cfg, out))
     bad = _invalid_shards(run, manifest, frames=cfg.labels.frames)
     if bad:
         for line in bad:
@@ -392,10 +365,22 @@ def stage_student(cfg: Config, run: RunDirectory, board: ProgressBoard, *, allow
     shard_sha256 = [s["sha256"] for s in manifest["shards"]]
     result = _train_in_actor(cfg, board, "student", cfg.student.steps, "train", shard_paths, init, out,
                              expected, None, shard_sha256)
-    return {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
+    info = {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
             "workers": cfg.student.workers,
             "wall_s": round(result["wall_s"], 2), "data_wait_s": round(result["data_wait_s"], 3),
             "last_loss": result["last_loss"], "init_from": init}
+    return _guarded(cfg, board, info, _student_guards(cfg, out))
+
+
+def _student_guards(cfg: Config, out: str) -> list:
+    """The student's guards on its metrics.jsonl: its flow collapsed, its loss at the floor of an exact copy."""
+    lines = read_metrics(RunFS.open(out))
+    floor = student_loss_floor(cfg)
+    found = [guards.check_flow_collapsed(lines, stage="student", min_flow_px=cfg.guards.min_flow_px)]
+    if floor is not None:
+        found.append(guards.check_loss_not_zero(lines, stage="student", min_loss=cfg.guards.min_student_loss,
+                                                floor=floor))
+    return found
 
 
 def stage_finetune(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:

@@ -55,9 +55,18 @@ def render_markdown(report: dict) -> str:
            f"{', '.join(report.get('recomputed', [])) or 'nothing'}.", "",
            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(r) + " |" for r in _rows(report)]
+    if report.get("warnings"):
+        out += ["", "## Warnings: degenerate training", "",
+                "A stage ran without learning (tasks/guards.py; thresholds in the config's `guards` section):", ""]
+        out += [f"- **{w['stage']}** ({w['guard']}, {w['value']:.4g}): {w['message']}" for w in report["warnings"]]
     out += ["", "## Stages", ""]
     for name, info in report["stages"].items():
         out.append(f"- **{name}**: " + ", ".join(f"{k} {v}" for k, v in _flat(info).items()))
+    if report.get("curves"):
+        out += ["", "## Training curves", "",
+                "Loss (thin: each logged step, thick: its moving average), learning rate and, when validated "
+                "during training, validation EPE by step, for every teacher and the student (from each stage's "
+                "metrics.jsonl).", "", f"![training curves]({report['curves']})"]
     out += ["", "## Flow pictures", "",
             "Frame 1, ground truth, each model's flow (Middlebury colour wheel, one scale per figure) and the "
             "ensemble's confidence (white = confident).", ""]
@@ -71,6 +80,7 @@ def _flat(info: dict, prefix: str = "") -> dict:
     for k, v in info.items():
         if isinstance(v, dict):
             out.update(_flat(v, f"{prefix}{k}."))
-        elif k != "fingerprint" and v is not None:  # None = not applicable (e.g. resumed_from of a fresh stage)
+        # None = not applicable (e.g. resumed_from of a fresh stage); warnings have their own section
+        elif k not in ("fingerprint", "warnings") and v is not None:
             out[f"{prefix}{k}"] = v
     return out

@@ -1,7 +1,10 @@
-"""Resource pre-flight: before any work starts, every stage the command will run must fit on one node of the Ray
-cluster, or the command stops with a ConfigError naming the stage, what it asked for and what exists (a Ray request
-that fits no node would otherwise wait forever: Ray only logs it). On a cluster that autoscales
-(``ray.resource_wait_s`` > 0) a stage that fits no node yet is waited for, with a message, up to that timeout."""
+"""Resource pre-flight: before any work starts, every stage the command will run must fit the Ray cluster, or the
+command stops with a ConfigError naming the stage, what it asked for and what exists (a Ray request that fits no
+node would otherwise wait forever: Ray only logs it, and Ray Train retries a worker group that cannot start). A stage
+holds one actor or task at a time, except a data-parallel one: its ``workers`` workers (each on one node, as Ray
+Train places them) start together, and the teachers' groups all at once, so all of them must fit the nodes together
+(:func:`stage_bundles`; the group actor that follows a job asks for no CPU). On a cluster that autoscales
+(``ray.resource_wait_s`` > 0) a stage that does not fit yet is waited for, with a message, up to that timeout."""
 
 from __future__ import annotations
 
@@ -38,6 +41,17 @@ def stage_requests(cfg: Config, command: str) -> dict[str, tuple[str, dict[str, 
     return out
 
 
+def stage_bundles(cfg: Config, command: str) -> dict[str, int]:
+    """{stage: how many of its actors or workers must be placed at once}: 1, or a data-parallel stage's workers
+    (every teacher's group for the teachers, launched together; a single-actor teacher beyond the cluster queues)."""
+    counts = {name: 1 for name in stage_requests(cfg, command)}
+    if "teachers" in counts and cfg.teacher.workers > 1:
+        counts["teachers"] = cfg.teacher.count * cfg.teacher.workers
+    if "student" in counts and cfg.student.workers > 1:
+        counts["student"] = cfg.student.workers
+    return counts
+
+
 def eval_resources(cfg: Config) -> dict[str, float]:
     """The evaluation task's resources: those of the largest model stage it evaluates (teachers, student,
     fine-tuned model)."""
@@ -57,7 +71,15 @@ def gpu_workers_reusable(cfg: Config) -> bool:
 
 
 def _fits(ask: dict[str, float], node: dict[str, float]) -> bool:
-    return all(node.get(k, 0.0) + 1e-9 >= v for k, v in ask.items() if v > 0)
+    return _room(ask, node) >= 1
+
+
+def _room(ask: dict[str, float], node: dict[str, float]) -> int:
+    """How many bundles ``ask`` one node holds at once."""
+    asked = {k: v for k, v in ask.items() if v > 0}
+    if not asked:
+        return 1 << 30
+    return min(int((node.get(k, 0.0) + 1e-9) // v) for k, v in asked.items())
 
 
 def _describe(nodes: list[dict[str, float]]) -> str:
@@ -72,19 +94,36 @@ def _describe(nodes: list[dict[str, float]]) -> str:
     return f"{len(nodes)} nodes: the largest has {fmt(big)} (in all {fmt(total)})"
 
 
-def _misfits(requests: dict, nodes: list[dict[str, float]]) -> dict:
-    return {name: req for name, req in requests.items() if not any(_fits(req[1], n) for n in nodes)}
+def _misfits(requests: dict, nodes: list[dict[str, float]], counts: dict[str, int] | None = None) -> dict:
+    """The stages whose ``counts`` bundles (default 1) the nodes cannot hold at once: {name: (section, ask, room)}."""
+    counts = counts or {}
+    out = {}
+    for name, (section, ask) in requests.items():
+        room = sum(min(_room(ask, n), 1 << 20) for n in nodes)
+        if room < counts.get(name, 1):
+            out[name] = (section, ask, room)
+    return out
 
 
-def _message(cfg: Config, misfits: dict, nodes: list[dict[str, float]], *, waited_s: float) -> str:
+def _message(cfg: Config, misfits: dict, nodes: list[dict[str, float]], *, waited_s: float,
+             counts: dict[str, int] | None = None) -> str:
+    counts = counts or {}
     lines = []
-    for name, (section, ask) in misfits.items():
+    for name, (section, ask, room) in misfits.items():
         keys = (f"{section}.num_cpus = {ask['CPU']:g}, {section}.num_gpus = {ask['GPU']:g}" if "/" not in section
                 else f"the largest of teacher/student/finetune num_cpus = {ask['CPU']:g}, num_gpus = {ask['GPU']:g}")
-        lines.append(f"stage {name} asks for {ask['CPU']:g} CPU and {ask['GPU']:g} GPU per actor or task ({keys})")
+        n = counts.get(name, 1)
+        if n == 1:
+            lines.append(f"stage {name} asks for {ask['CPU']:g} CPU and {ask['GPU']:g} GPU per actor or task "
+                         f"({keys})")
+        else:
+            what = (f"{cfg.teacher.count} teachers × teacher.workers = {cfg.teacher.workers}" if name == "teachers"
+                    else f"{section}.workers = {n}")
+            lines.append(f"stage {name} starts {n} data-parallel workers at once ({what}), each asking for "
+                         f"{ask['CPU']:g} CPU and {ask['GPU']:g} GPU ({keys}); the nodes hold {room} of them")
     waited = f" after waiting {waited_s:.0f} s (ray.resource_wait_s)" if waited_s else ""
-    hint = ("Lower those values, or run where the resources exist: a local Ray detects the machine's GPUs unless "
-            "ray.num_gpus is set")
+    hint = ("Lower those values (or the workers), or run where the resources exist: a local Ray detects the "
+            "machine's GPUs unless ray.num_gpus is set")
     if cfg.ray.address is None and cfg.ray.num_gpus is not None:
         hint += f" (this config sets ray.num_gpus = {cfg.ray.num_gpus})"
     hint += "; on a cluster that autoscales, set ray.resource_wait_s to wait for the nodes."
@@ -92,13 +131,15 @@ def _message(cfg: Config, misfits: dict, nodes: list[dict[str, float]], *, waite
         + hint
 
 
-def _request_scale_up(misfits: dict) -> None:
-    """Ask an autoscaler (if the cluster has one) for one bundle per missing stage (none: withdraw the request);
-    harmless without one."""
+def _request_scale_up(misfits: dict, counts: dict[str, int] | None = None) -> None:
+    """Ask an autoscaler (if the cluster has one) for the bundles of every missing stage (none: withdraw the
+    request); harmless without one."""
+    counts = counts or {}
     try:
         from ray.autoscaler.sdk import request_resources
 
-        request_resources(bundles=[{k: v for k, v in ask.items() if v > 0} for _, ask in misfits.values()])
+        request_resources(bundles=[{k: v for k, v in ask.items() if v > 0}
+                                   for name, (_, ask, _) in misfits.items() for _ in range(counts.get(name, 1))])
     except Exception:  # no autoscaler API / not permitted: waiting still works if nodes join
         pass
 
@@ -109,6 +150,7 @@ def check_cluster_resources(cfg: Config, command: str, *, wait_s: float | None =
     default ``cfg.ray.resource_wait_s``, for an autoscaling cluster to add nodes). Also refuses ``device = cuda`` for
     a stage that asks for no GPU (Ray gives it none; it runs on CPU)."""
     requests = stage_requests(cfg, command)
+    counts = stage_bundles(cfg, command)
     if cfg.device.startswith("cuda"):
         cpu_only = [f"{name} ({section}.num_gpus = 0)" for name, (section, ask) in requests.items()
                     if ask["GPU"] == 0]
@@ -119,16 +161,23 @@ def check_cluster_resources(cfg: Config, command: str, *, wait_s: float | None =
     wait_s = cfg.ray.resource_wait_s if wait_s is None else wait_s
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.monotonic()
-    misfits = _misfits(requests, _nodes())
+    misfits = _misfits(requests, _nodes(), counts)
     if misfits and wait_s > 0:
-        asks = ", ".join(f"{name}: {ask['CPU']:g} CPU + {ask['GPU']:g} GPU" for name, (_, ask) in misfits.items())
+        asks = ", ".join(f"{name}: {_times(counts.get(name, 1))}{ask['CPU']:g} CPU + {ask['GPU']:g} GPU"
+                         for name, (_, ask, _) in misfits.items())
         log(f"waiting up to {wait_s:g} s (ray.resource_wait_s) for the cluster to add a node for {asks}")
-        _request_scale_up(misfits)
+        _request_scale_up(misfits, counts)
         try:
             while misfits and time.monotonic() - t0 < wait_s:
                 time.sleep(min(POLL_S, max(0.0, wait_s - (time.monotonic() - t0))))
-                misfits = _misfits(requests, _nodes())
+                misfits = _misfits(requests, _nodes(), counts)
         finally:
             _request_scale_up({})  # withdraw the standing request: the stages' own actors ask from here on
     if misfits:
-        raise ConfigError(_message(cfg, misfits, _nodes(), waited_s=time.monotonic() - t0 if wait_s > 0 else 0.0))
+        raise ConfigError(_message(cfg, misfits, _nodes(), waited_s=time.monotonic() - t0 if wait_s > 0 else 0.0,
+                                   counts=counts))
+
+
+def _times(n: int) -> str:
+    """'' for one bundle, '4 × ' for four."""
+    return "" if n == 1 else f"{n} × "

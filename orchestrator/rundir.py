@@ -2,12 +2,12 @@
 
 ```
 RUN/config.yaml            resolved config        RUN/config.hash   its hash (guards resumption)
-RUN/teachers/t<i>/         ckpt-<step>.pt (+ .sha256), state.json
+RUN/teachers/t<i>/         ckpt-<step>.pt (+ .sha256), state.json, metrics.jsonl (training curves), tb/
 RUN/labels/manifest.json   ensemble fingerprint, shard plan, per-shard status and sha256
 RUN/labels/part-<k>.parquet
 RUN/student/ RUN/finetune/ RUN/semi/
 RUN/eval/cache.json        evaluation results per (model fingerprint, dataset)
-RUN/report.json  RUN/report.md  RUN/vis/*.png
+RUN/report.json  RUN/report.md  RUN/vis/*.png (vis/curves.png: every stage's training curves)
 ```
 The root is a local path or any URI ``pyarrow.fs`` understands (``s3://bucket/run``, ``gs://...``): every file goes
 through :class:`tasks.storage.RunFS`. Locally every write is temp file + rename (tasks.io_atomic) and readers skip
@@ -221,10 +221,44 @@ class RunDirectory:
 
     # -- report ------------------------------------------------------------------------------------------------
     def write_report(self, report: dict) -> None:
+        """RUN/report.json and RUN/report.md, with the training curves drawn first (``report["curves"]``: the
+        picture's path inside the run directory, None when no stage has logged a step)."""
         from distillflow.orchestrator.report import render_markdown
 
+        if "curves" not in report:
+            report["curves"] = self.write_curves()
         self.write_text("report.json", json.dumps(report, indent=2))
         self.write_text("report.md", render_markdown(report))
+
+    #: where the training curves picture of the run goes (inside the run directory)
+    CURVES_FIGURE = "vis/curves.png"
+
+    def stage_curves(self) -> dict[str, dict[str, list[dict]]]:
+        """{stage: {run: metrics.jsonl lines}} of the run's training stages: each teacher, the student,
+        fine-tuning and semi (stages without lines are left out)."""
+        from distillflow.tasks.curves import read_metrics
+
+        folders = {"teachers": {f"t{i}": self.teacher_dir(i) for i in range(self.cfg.teacher.count)},
+                   "student": {"student": self.stage_dir("student")},
+                   "finetune": {"finetune": self.stage_dir("finetune")}, "semi": {"semi": self.stage_dir("semi")}}
+        out = {}
+        for stage, runs in folders.items():
+            lines = {name: read_metrics(self.fs.sub_at(folder), warn=self.warn) for name, folder in runs.items()}
+            lines = {name: found for name, found in lines.items() if found}
+            if lines:
+                out[stage] = lines
+        return out
+
+    def write_curves(self) -> str | None:
+        """Draw the loss, learning-rate (and validation) curves of every stage into RUN/vis/curves.png; its path
+        relative to the run directory, or None when no stage has logged a step."""
+        from distillflow.tasks.plot import curves_png
+
+        png = curves_png(self.stage_curves())
+        if png is None:
+            return None
+        self.write_bytes(self.CURVES_FIGURE, png)
+        return self.CURVES_FIGURE
 
     @staticmethod
     def format_results(report: dict) -> str:

@@ -31,7 +31,11 @@ _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 class ModelConfig:
     """Which network and how wide (``width`` multiplies every channel count)."""
 
+    #: the flow network: irr_pwc (the paper's IRR-PWC backbone), pwc (PWC-Net), flownets or flownetc (the paper's
+    #: framework generalisation)
     arch: str = "irr_pwc"
+    #: channel multiplier of every layer (1.0 = the paper's feature pyramid 16/32/64/96/128/192 channels); smaller
+    #: is faster and less accurate
     width: float = 1.0
 
 
@@ -39,12 +43,17 @@ class ModelConfig:
 class OptimConfig:
     """Adam with an optional 'disrupted' schedule (periodic restarts of a step decay), and gradient clipping."""
 
+    #: Adam's learning rate, at the start of every cycle of the disrupted schedule (paper: 1e-4)
     lr: float = 1e-4
+    #: Adam's L2 weight decay (0 = none)
     weight_decay: float = 0.0
+    #: learning-rate schedule: constant, or disrupted (PWC-Net+'s periodic restarts, the paper's: see cycle_steps)
     schedule: str = "constant"
-    #: disrupted schedule: length of one cycle in steps and the decay factor inside a cycle
+    #: disrupted schedule: length of one cycle in steps; the lr restarts at ``lr`` after each (paper preset: 200k)
     cycle_steps: int = 100000
+    #: disrupted schedule: the factor the lr decays to (exponentially) by the end of a cycle (paper preset: 0.5)
     cycle_decay: float = 0.5
+    #: largest global L2 norm of the gradients per step (larger ones are scaled down; 0 = no clipping)
     grad_clip: float = 10.0
     #: consecutive non-finite steps tolerated before training stops with a NumericalError
     max_bad_steps: int = 5
@@ -54,15 +63,26 @@ class OptimConfig:
 class StageConfig:
     """Settings every training stage shares."""
 
+    #: training steps (iterations) of this stage (paper: teachers 800k with the warm-up, student 600k, fine-tuning
+    #: 1,000k)
     steps: int = 1000
+    #: pairs per step: the global batch, split over ``workers`` (paper: 4)
     batch_size: int = 4
+    #: training crop [height, width] in pixels; a smaller frame is upscaled to cover it first (paper: 320×896 on
+    #: KITTI, 384×768 on Sintel)
     crop: list[int] = field(default_factory=lambda: [320, 896])
+    #: steps between checkpoints (full state: model, optimiser, schedule, RNG, step); a stopped stage resumes
+    #: from its newest valid one
     ckpt_every: int = 100
+    #: checkpoints kept in the stage's folder (older ones are deleted); a teacher's last
+    #: labels.members_per_teacher of them are its ensemble members (paper: 5)
     keep: int = 5
+    #: steps between progress updates (progress bar or log line, with the smoothed loss)
     log_every: int = 10
     optim: OptimConfig = field(default_factory=OptimConfig)
-    #: resources of the Ray actor that runs this stage (of each worker when ``workers`` > 1)
+    #: CPUs of the Ray actor that runs this stage (of each worker when ``workers`` > 1); its torch threads follow
     num_cpus: float = 1.0
+    #: GPUs of that actor (of each worker); a fraction shares a GPU, 0 = CPU only
     num_gpus: float = 0.0
     #: data-parallel workers (teacher and student): 1 = one actor; N > 1 = a Ray Train job of N DDP workers that
     #: split each step's ``batch_size`` samples (the global batch) in N equal shares (orchestrator/ddp.py)
@@ -79,11 +99,20 @@ class AugmentConfig:
     ``affine_prob`` a zoom-in by up to 1 + ``max_scale`` with a rotation and translation about the centre (both
     frames, plus a small relative jitter of frame 2), then the crop, then colour jitter."""
 
+    #: probability of a horizontal flip of the pair (the flow's x component negated)
     flip_prob: float = 0.5
+    #: probability of the zoom-in affine (scale, rotation and translation about the centre, both frames)
     affine_prob: float = 0.5
+    #: largest zoom-in of the affine: a scale drawn log-uniformly in [1, 1 + max_scale] (paper preset, KITTI: 0.1)
     max_scale: float = 0.15
+    #: largest rotation of the affine in degrees (±; frame 2 turns up to half as much again) (paper preset, KITTI:
+    #: 1.5)
     max_rotation_deg: float = 3.0
+    #: largest shift of the affine, a fraction of the frame's width and height (±; frame 2 up to half as much
+    #: again) (paper preset, KITTI: 0.02)
     max_translation: float = 0.03
+    #: probability of a mild colour jitter (brightness 0.8–1.25×, contrast, saturation, hue, gamma; shared by both
+    #: frames)
     color_prob: float = 1.0
 
 
@@ -91,9 +120,16 @@ class AugmentConfig:
 class TeacherConfig(StageConfig):
     """Stage 1: N independent teachers, L1 = Lpho + 0.1·Lsmo after a warm-up on all pixels."""
 
+    #: teachers trained independently, each with its own seed (paper: 2); a larger count on a run trains only the
+    #: new ones (--teachers)
     count: int = 2
+    #: photometric loss Lpho: census (the paper's: 7×7 soft census), ssim, brightness or brightness+ssim (the
+    #: paper's ablation)
     photometric: str = "census"
+    #: weight of the edge-aware smoothness term: L1 = Lpho + smooth_weight·Lsmo (paper: 0.1)
     smooth_weight: float = 0.1
+    #: leave fw-bw occluded pixels out of Lpho after the warm-up (false: every pixel, the ablation's "no occlusion
+    #: handling" row)
     occlusion: bool = True
     #: fraction of the steps trained with the photometric loss on all pixels (paper: 200k of 800k)
     warmup_fraction: float = 0.25
@@ -114,10 +150,17 @@ class TeacherConfig(StageConfig):
 class LabelConfig:
     """Pseudo-label fan-out: the last ``members_per_teacher`` checkpoints of every teacher, averaged."""
 
+    #: the last N checkpoints of every teacher that form the ensemble: the pseudo flow is the average of their
+    #: predictions, the confidence the fw-bw check of it (paper: 5, with 2 teachers 10 predictions); at most
+    #: teacher.keep
     members_per_teacher: int = 5
+    #: pairs per Parquet shard, one Ray task each (a shard holds pairs of one image size)
     shard_size: int = 8
+    #: labelling tasks running at once (bounded with ray.wait)
     max_in_flight: int = 2
+    #: CPUs of each labelling task
     num_cpus: float = 1.0
+    #: GPUs of each labelling task (a fraction such as 0.5 shares a GPU)
     num_gpus: float = 0.0
     #: ``embed``: the frames' PNG bytes in every shard (self-contained; object-store runs, the dataset not on every
     #: node); ``reference``: a row keeps the dataset SPEC, the pair's index and each frame's sha256 and the student
@@ -129,14 +172,26 @@ class LabelConfig:
 class TransformConfig:
     """The challenging transformations of stage 2 (DESIGN §1), each with its probability."""
 
+    #: probability of superpixel noise: 8–16 SLIC superpixels of I2 filled with random noise, the teacher's labels
+    #: kept (the student learns to hallucinate their motion)
     superpixel_prob: float = 0.5
+    #: SLIC segments of I2 the noise picks from (paper: ~200)
     superpixel_segments: int = 200
+    #: probability of the affine (scale, rotation, translation, as in Spatial Transformer Networks) of both frames
+    #: and the teacher's flow and confidence (flow vectors transformed too)
     affine_prob: float = 0.5
+    #: affine scale range: drawn log-uniformly in [1 − max_scale, 1 + max_scale]
     max_scale: float = 0.1
+    #: affine rotation range in degrees (±)
     max_rotation_deg: float = 5.0
+    #: affine shift range, a fraction of the frame's width and height (±)
     max_translation: float = 0.05
+    #: probability of downscaling the pair and its labels before the crop
     downscale_prob: float = 0.2
+    #: smallest downscale factor: drawn in [min_downscale, 1], never below the crop size
     min_downscale: float = 0.7
+    #: probability of the colour transformation (contrast, brightness over- and under-exposure, saturation, hue,
+    #: gamma)
     color_prob: float = 0.8
 
 
@@ -144,9 +199,14 @@ class TransformConfig:
 class StudentConfig(StageConfig):
     """Stage 2: variant 2 (confidence view, default) or variant 1 (occlusion view), initialised from a teacher."""
 
+    #: 2 = confidence view: L2 = Ldis + smooth_weight·Lsmo on the pseudo-labels (the paper's default); 1 =
+    #: occlusion view: Lpho + Locc + smooth_weight·Lsmo
     variant: int = 2
+    #: weight of the student's edge-aware smoothness term (paper: 0.1)
     smooth_weight: float = 0.1
+    #: photometric loss of variant 1 (census, ssim, brightness, brightness+ssim); variant 2 has none
     photometric: str = "census"
+    #: the teacher whose final weights start the student: teacher<i> with i < teacher.count
     init_from: str = "teacher0"
     transforms: TransformConfig = field(default_factory=TransformConfig)
     #: MiB of decoded shard rows the reader keeps across epochs, per loader process (the training process, or each of
@@ -158,10 +218,16 @@ class StudentConfig(StageConfig):
 class FinetuneConfig(StageConfig):
     """Optional supervised fine-tuning on labelled data, then semi-supervised distillation."""
 
+    #: run supervised fine-tuning of the student after stage 2 (Lsup on valid ground-truth pixels; needs
+    #: finetune.data)
     enabled: bool = False
+    #: labelled dataset SPECs to fine-tune on, e.g. kitti2015:ROOT or sintel:ROOT?pass=clean
     data: list[str] = field(default_factory=list)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    #: after fine-tuning, self-annotate train_data with the fine-tuned model (flow and confidence) and train on it
+    #: mixed with the labelled pairs (repeated n2/n1 times)
     semi_supervised: bool = False
+    #: steps of that semi-supervised stage (paper: 600k)
     semi_steps: int = 1000
     #: MiB of decoded self-annotated shard rows the semi-supervised stage keeps across epochs, as student.cache_mb
     cache_mb: float = 1024.0
@@ -171,25 +237,82 @@ class FinetuneConfig(StageConfig):
 class RayConfig:
     """Where Ray runs: ``address`` joins a cluster (``auto`` under ``ray job submit``), else a local Ray."""
 
+    #: Ray cluster to join: auto (under ray job submit), HOST:6379 or ray://HOST:10001; null = start a local Ray
+    #: (or join RAY_ADDRESS when it is set) (--address)
     address: str | None = None
+    #: CPUs of a local Ray (not used when joining a cluster) (--num-cpus)
     num_cpus: int = 2
     #: GPUs of a local Ray; None = as many as Ray detects (0 hides them all)
     num_gpus: int | None = None
     #: a cluster that autoscales: how long a stage may wait for the nodes its resources need (0 = the cluster is
     #: fixed, a stage asking for more than any node has is an error at once)
     resource_wait_s: float = 0.0
+    #: how often a stage is restarted after a failure before the command stops with the error: a stage actor's
+    #: restarts (Ray's max_restarts) and a data-parallel group's (Ray Train's FailureConfig: failed workers, a worker
+    #: group that cannot start within RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S, 60 s, and preemptions, each counted
+    #: up to this); every restart resumes from the newest valid checkpoint. Never unbounded
+    max_failures: int = 3
+
+
+@dataclass
+class LoggingConfig:
+    """Training curves (tasks/curves.py): every stage always writes ``metrics.jsonl`` in its folder; these add
+    TensorBoard and validation during training. None of them changes the weights: not part of the config hash."""
+
+    #: also write TensorBoard event files in each stage folder's tb/ (needs tensorboardX); a URI run directory gets
+    #: them written locally and uploaded to tb/ at every checkpoint and at the end of the stage
+    tensorboard: bool = False
+    #: validate the current weights every this many steps in every training stage (0 = off), on logging.val_data;
+    #: the means land in metrics.jsonl as val_epe_all, val_epe_noc, val_epe_occ, val_fl_all, val_occ_f1
+    eval_every: int = 0
+    #: the labelled dataset SPEC of that validation, required when eval_every > 0 (a held-out split, kept small: it
+    #: runs inside the training loop), e.g. synthetic?split=train&n=8&size=64x96&seed=99
+    val_data: str | None = None
+
+
+@dataclass
+class GuardConfig:
+    """Degenerate-training guards (tasks/guards.py): a stage that ran without learning is named with its figure and
+    what to try, in the log and the report. They read what the stages leave: not part of the config hash."""
+
+    #: what a finding does: warn (a warning in the log and in report.json/report.md) or stop (the command ends with
+    #: the finding after the stage; everything written stays, so the same command continues once settings change)
+    on_degenerate: str = "warn"
+    #: a teacher whose loss fell by no more than this share during its warm-up (means of the first and last fifth of
+    #: its logged warm-up steps; judged with at least 10 of them) is not learning. 0 flags a flat or rising loss
+    #: only: census losses fall a few % at most in a short warm-up even when the flow is learnt (the flow guard,
+    #: min_flow_px, is the sharper test)
+    min_loss_drop: float = 0.0
+    #: mean |flow| in pixels of the ensemble's pseudo-labels over the training frames below which the teachers
+    #: predict no motion (a zero-flow model would follow)
+    min_flow_px: float = 0.1
+    #: a confident share of the pseudo-label pixels at most this, or at least 1 - this, is degenerate (a zero flow
+    #: is confident everywhere)
+    confident_margin: float = 0.001
+    #: a student whose smoothed loss ends within this of the loss of an exact copy of its pseudo-labels (4·ψ(0) ≈ 0.63
+    #: for the confidence view) reproduces them exactly, as (near) zero labels allow
+    min_student_loss: float = 0.01
 
 
 @dataclass
 class Config:
     """The whole pipeline: teachers → labels → student → (finetune) → eval."""
 
+    #: the preset the values start from: tiny, demo, paper or paper-sintel (a config file and --set change it)
     preset: str = "demo"
+    #: base seed: teacher i trains with seed·1000 + i, the student with seed·1000 + 500, fine-tuning + 600 and the
+    #: semi-supervised stage + 700
     seed: int = 0
+    #: where the stages compute: auto (CUDA when the stage's process sees a GPU, else CPU), cpu, cuda or cuda:N
     device: str = "auto"
+    #: fw-bw occlusion check: p is occluded when |wf + ŵf|² ≥ alpha1·(|wf|² + |ŵf|²) + alpha2 (paper: 0.01)
     alpha1: float = 0.01
+    #: the constant term of that check, in px² (paper: 0.5)
     alpha2: float = 0.5
+    #: unlabelled training data of the teachers and the pseudo-labels: dataset SPECs KIND[:PATH][?key=value&...]
+    #: (--data)
     train_data: list[str] = field(default_factory=lambda: ["synthetic?split=train"])
+    #: labelled benchmarks `distillflow run` evaluates every model on, dataset SPECs (--eval)
     eval_data: list[str] = field(default_factory=lambda: ["synthetic?split=test"])
     model: ModelConfig = field(default_factory=ModelConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
@@ -197,6 +320,8 @@ class Config:
     student: StudentConfig = field(default_factory=StudentConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     ray: RayConfig = field(default_factory=RayConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    guards: GuardConfig = field(default_factory=GuardConfig)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -438,10 +563,36 @@ def validate(cfg: Config) -> Config:
     _check(cfg.ray.num_gpus is None or cfg.ray.num_gpus >= 0, "ray.num_gpus", cfg.ray.num_gpus,
            ">= 0, or null to detect the GPUs")
     _check(cfg.ray.resource_wait_s >= 0, "ray.resource_wait_s", cfg.ray.resource_wait_s, ">= 0 seconds")
+    _check(cfg.ray.max_failures >= 0, "ray.max_failures", cfg.ray.max_failures,
+           ">= 0 restarts (0 = a failure stops the command at once)")
+    _validate_logging(cfg.logging)
+    _validate_guards(cfg.guards)
     if cfg.finetune.enabled:
         _check(len(cfg.finetune.data) > 0, "finetune.data", cfg.finetune.data,
                "labelled dataset SPECs when finetune.enabled is true")
     return cfg
+
+
+def _validate_logging(lg: LoggingConfig) -> None:
+    """The ``logging`` section: a validation interval >= 0, and a dataset to validate on when it is on."""
+    _check(lg.eval_every >= 0, "logging.eval_every", lg.eval_every, ">= 0 steps (0 = no validation during training)")
+    if lg.val_data is not None and not lg.val_data.strip():
+        raise ConfigError("config value logging.val_data = '' is empty: give a labelled dataset SPEC such as "
+                          "synthetic?split=train&n=8&size=64x96&seed=99, or null")
+    if lg.eval_every > 0 and lg.val_data is None:
+        raise ConfigError(f"config value logging.eval_every = {lg.eval_every} validates during training, but "
+                          f"logging.val_data is not set: give the labelled dataset SPEC to validate on, e.g. "
+                          f"--set 'logging.val_data=synthetic?split=train&n=8&size=64x96&seed=99' (a held-out "
+                          f"split, not the eval_data test set), or set logging.eval_every=0")
+
+
+def _validate_guards(g: GuardConfig) -> None:
+    """The ``guards`` section: an action and thresholds in range."""
+    _check(g.on_degenerate in ("warn", "stop"), "guards.on_degenerate", g.on_degenerate, "warn or stop")
+    _check(0 <= g.min_loss_drop < 1, "guards.min_loss_drop", g.min_loss_drop, "a share in [0, 1), e.g. 0.01")
+    _check(g.min_flow_px >= 0, "guards.min_flow_px", g.min_flow_px, ">= 0 pixels (0 = off)")
+    _check(0 <= g.confident_margin < 0.5, "guards.confident_margin", g.confident_margin, "a share in [0, 0.5)")
+    _check(g.min_student_loss >= 0, "guards.min_student_loss", g.min_student_loss, ">= 0 (0 = off)")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -519,6 +670,10 @@ def dump_yaml(cfg: Config) -> str:
 #: keys that do not change what is trained: where it runs, what it is evaluated on, how many teachers (adding one
 #: trains only the new one), resources
 _UNHASHED = {("ray",), ("eval_data",), ("teacher", "count"), ("device",)}
+#: what is logged and validated during training never changes the weights (tests/test_curves.py proves it bitwise)
+_UNHASHED |= {("logging",)}
+#: the guards judge what the stages left; they change no weight
+_UNHASHED |= {("guards",)}
 for _stage in ("teacher", "student", "finetune"):
     _UNHASHED |= {(_stage, "num_cpus"), (_stage, "num_gpus"), (_stage, "log_every"), (_stage, "workers"),
                   (_stage, "loader_workers")}

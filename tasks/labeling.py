@@ -7,6 +7,8 @@ import time
 from collections import defaultdict
 from typing import Sequence
 
+import numpy as np
+
 from distillflow.tasks.config import Config, config_hash, from_dict
 from distillflow.tasks.datasets import open_dataset
 from distillflow.tasks.errors import DataError
@@ -83,7 +85,9 @@ def label_shard(cfg_dict: dict, members: Sequence[str], items: Sequence[Sequence
     t_label = time.perf_counter() - t1
     t2 = time.perf_counter()
     info = write_shard(out_path, rows, metadata=metadata)
+    # the degenerate-training guards read these (tasks/guards.py): confident share, mean |flow| of the ensemble
     confident = sum(float(r["conf_fw"].mean()) for r in rows) / max(1, len(rows))
+    flow_px = sum(float(np.hypot(r["flow_fw"][..., 0], r["flow_fw"][..., 1]).mean()) for r in rows) / max(1, len(rows))
     return dict(info, load_s=t_load, label_s=t_label, write_s=time.perf_counter() - t2,
                 total_s=time.perf_counter() - t0,
-                confident_fw=confident, members=len(members))
+                confident_fw=confident, flow_px=flow_px, members=len(members))

@@ -22,6 +22,7 @@ def preflight(cfg: Config, command: str, *, run_root: str | None = None) -> None
     check_model(cfg)
     init_teacher_index(cfg)
     check_init_checkpoint(cfg)
+    check_logging(cfg)
     datasets = check_inputs(cfg, command)
     if run_root is not None:
         check_run_root(run_root, datasets)
@@ -74,6 +75,14 @@ def check_init_checkpoint(cfg: Config) -> None:
                               f"the checkpoint's, or give a checkpoint of this model") from None
 
 
+def check_logging(cfg: Config) -> None:
+    """``logging.tensorboard`` needs a TensorBoard writer that imports (tensorboardX, or the tensorboard package)."""
+    if cfg.logging.tensorboard:
+        from distillflow.tasks.curves import summary_writer_class
+
+        summary_writer_class()
+
+
 def check_inputs(cfg: Config, command: str) -> dict:
     """Open every dataset the command will read and check its pairs from the file headers (frames exist, decode,
     have one size per pair within the limits of :mod:`tasks.limits`; GT flow files well-formed), and that the
@@ -85,7 +94,10 @@ def check_inputs(cfg: Config, command: str) -> dict:
         roles.update({spec: "eval_data" for spec in cfg.eval_data if spec not in roles})
     if cfg.finetune.enabled and command in ("run", "finetune"):
         roles.update({spec: "finetune.data" for spec in cfg.finetune.data if spec not in roles})
-    labelled_roles = {"eval_data": "evaluation", "finetune.data": "supervised fine-tuning"}
+    if cfg.logging.eval_every > 0 and cfg.logging.val_data and command != "label":
+        roles.setdefault(cfg.logging.val_data, "logging.val_data")
+    labelled_roles = {"eval_data": "evaluation", "finetune.data": "supervised fine-tuning",
+                      "logging.val_data": "validation during training"}
     datasets = {}
     for spec, role in roles.items():
         datasets[spec] = dataset = check_dataset(spec)

@@ -19,6 +19,7 @@ import torch
 from distillflow.tasks import losses
 from distillflow.tasks.batching import ConcatPairs, collate, item_rng, sample_indices
 from distillflow.tasks.config import AugmentConfig, Config, FinetuneConfig, TransformConfig, config_hash
+from distillflow.tasks.curves import CurveOptions
 from distillflow.tasks.datasets import open_dataset
 from distillflow.tasks.errors import ConfigError, DataError
 from distillflow.tasks.occlusion import fb_occlusion
@@ -82,7 +83,22 @@ class TeacherObjective:
             batch["img1"], batch["img2"], fw, bw, weights=t.level_weights, photometric=t.photometric,
             smooth_weight=t.smooth_weight, use_occlusion=use_occ, alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2,
             max_occluded=t.max_occluded if t.max_occluded < 1 else None)
-        return total, _scalars(terms)
+        return total, _scalars(dict(terms, flow_px=flow_px(fw[0])))
+
+
+def flow_px(flow: torch.Tensor) -> torch.Tensor:
+    """Mean |w| in pixels of a B×2×H×W flow, detached: the degenerate-training guards' collapse figure."""
+    return torch.linalg.vector_norm(flow.detach(), dim=1).mean()
+
+
+def student_loss_floor(cfg: Config) -> float | None:
+    """The loss of a student that copies its pseudo-labels exactly and predicts a smooth (zero) flow: Ldis of a
+    perfect copy is ψ(0) per component, direction and level, so L2_2 >= 2·2·ψ(0)·Σ level weights; None for the
+    occlusion view (its photometric term has no such floor)."""
+    if cfg.student.variant != 2:
+        return None
+    levels = 1.0 + sum(cfg.teacher.level_weights[1:6])  # the networks predict 5 levels below full resolution
+    return float(2 * 2 * losses.robust(torch.zeros(())) * levels)
 
 
 def _scalars(terms: dict) -> dict:
@@ -139,7 +155,7 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | P
     init_state = load_init_weights(cfg, source) if cfg.teacher.init_checkpoint else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
-                 replicas=replicas)
+                 replicas=replicas, curves=CurveOptions.of(cfg))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -328,7 +344,7 @@ class StudentObjective:
                 dis = dis + weight * (losses.distillation_loss(fw[level], target_fw, conf_fw)
                                       + losses.distillation_loss(bw[level], target_bw, conf_bw))
             total = dis + s.smooth_weight * smooth
-            return total, _scalars({"dis": dis, "smooth": smooth})
+            return total, _scalars({"dis": dis, "smooth": smooth, "flow_px": flow_px(fw[0])})
         # Variant 1: L2_1 = Lpho + Locc + 0.1·Lsmo; Locc over O' = clip(Õ − Oᵀ, 0, 1)
         pho_total, terms = losses.teacher_loss(img1, img2, fw[0], bw[0], photometric=s.photometric,
                                                smooth_weight=0.0, use_occlusion=True,
@@ -338,7 +354,7 @@ class StudentObjective:
         occ_loss = (losses.occlusion_distillation_loss(fw[0], batch["flow_fw"], occ_fw, 1 - batch["conf_fw"])
                     + losses.occlusion_distillation_loss(bw[0], batch["flow_bw"], occ_bw, 1 - batch["conf_bw"]))
         total = pho_total + occ_loss + s.smooth_weight * smooth
-        return total, _scalars({"pho": pho_total, "occ": occ_loss, "smooth": smooth})
+        return total, _scalars({"pho": pho_total, "occ": occ_loss, "smooth": smooth, "flow_px": flow_px(fw[0])})
 
 
 def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoint: str | Path | None,
@@ -361,7 +377,7 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
     return train(objective, model, cfg.student, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
-                 replicas=replicas)
+                 replicas=replicas, curves=CurveOptions.of(cfg))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -435,4 +451,5 @@ def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path
     extra = {**model_extra(cfg),
              "config_hash": stage_hash or config_hash(cfg, section="finetune"), "seed": seed}
     return train(objective, model, stage, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
-                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn)
+                 extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
+                 curves=CurveOptions.of(cfg))

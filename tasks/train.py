@@ -24,6 +24,7 @@ from distillflow.models import build_model
 from distillflow.tasks import checkpoint as ckpt
 from distillflow.tasks.batching import batch_loader, default_loader_workers
 from distillflow.tasks.config import Config, OptimConfig, StageConfig
+from distillflow.tasks.curves import CurveOptions, StageCurves
 from distillflow.tasks.errors import CheckpointError, NumericalError
 from distillflow.tasks.storage import split_location
 
@@ -141,14 +142,17 @@ class Replicas:
     replica ``rank`` of ``size`` builds only its equal share of it, slots ``rank·b/size … (rank+1)·b/size − 1``,
     each with the augmentation draws of its global slot, so any ``size`` sees the same data at every step. The
     orchestrator supplies ``wrap`` (the model as one replica whose backward averages gradients with the others',
-    e.g. DDP) and ``all_true`` (True on every replica iff the flag is True on all of them). Only rank 0 writes
-    the stage folder (checkpoints, ``state.json``); every replica reads it to resume.
+    e.g. DDP) and ``all_true`` (True on every replica iff the flag is True on all of them), and may supply
+    ``report``, called on every replica with its own metrics line at each line of the curves (Ray Train's report,
+    a barrier every worker must reach; rank 0's line carries the validation). Only rank 0 writes the stage folder
+    (checkpoints, ``state.json``, ``metrics.jsonl``); every replica reads it to resume.
     """
 
     rank: int = 0
     size: int = 1
     wrap: Callable[[torch.nn.Module], torch.nn.Module] | None = None
     all_true: Callable[[bool], bool] | None = None
+    report: Callable[[dict], None] | None = None
 
     @property
     def writer(self) -> bool:
@@ -217,7 +221,8 @@ def read_state(out_dir, *, warn: Callable[[str], None] | None = None) -> dict | 
 def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, out_dir: str | Path, seed: int,
           device: torch.device, extra: dict, init_state: dict | None = None,
           on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
-          warn: Callable[[str], None] | None = None, replicas: Replicas = ALONE) -> TrainResult:
+          warn: Callable[[str], None] | None = None, replicas: Replicas = ALONE,
+          curves: CurveOptions | None = None) -> TrainResult:
     """Train ``model`` for ``stage.steps`` steps, checkpointing every ``stage.ckpt_every`` steps into ``out_dir``.
 
     Resumes from the newest valid checkpoint in ``out_dir`` (a corrupt one is skipped with a warning); otherwise
@@ -225,6 +230,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     init. ``stop_after`` ends early after that many steps of this call (tests of resume). ``extra`` (JSON-able) is
     stored in every checkpoint: arch, width, config hash, input normalisation. ``replicas``: this process's share
     of a data-parallel stage (see :class:`Replicas`); rank 0 alone writes, and its reports are the ones to show.
+    ``curves``: TensorBoard and validation during training (:mod:`tasks.curves`); ``metrics.jsonl`` is always
+    written. Neither changes the weights: logging reads values only, validation restores every RNG and mode.
     """
     t_start = time.perf_counter()
     fs = _stage_fs(out_dir)
@@ -240,6 +247,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
 
     found = ckpt.latest_valid_checkpoint(fs, warn=warn)
     resumed_from = None
+    saved_ema = None
     if found is not None:
         step0, path, state = found
         saved_hash = state.get("extra", {}).get("config_hash")
@@ -249,6 +257,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 f"{extra['config_hash']}; use the config of that run, another run directory, or --force")
         ckpt.apply_checkpoint(state, model=model, optimizer=optimizer, scheduler=scheduler, restore_rng=True)
         start, resumed_from = int(step0), int(step0)
+        saved_ema = state.get("extra", {}).get("loss_ema")  # the loss EMA goes on as if never stopped
     else:
         if init_state is not None:
             model.load_state_dict(init_state)
@@ -271,16 +280,25 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
         make_batch = functools.partial(objective.make_batch, slots=replicas.slots(stage.batch_size))
     bad_in_row = skipped = 0
     last_loss: torch.Tensor | None = None  # kept on the device: read on the host only when logged or saved
-    ema: torch.Tensor | None = None
+    ema: torch.Tensor | None = None if saved_ema is None else torch.tensor(float(saved_ema), device=device)
+    info = {"arch": extra.get("arch"), "width": extra.get("width"), "input_norm": objective.input_norm,
+            "stage": objective.name}
+    log = StageCurves(fs, curves or CurveOptions(), start=start, total=total, log_every=stage.log_every,
+                      batch_size=stage.batch_size, device=device, writer=writer, info=info, warn=warn)
     max_norm = stage.optim.grad_clip if stage.optim.grad_clip > 0 else math.inf
     t_loop = time.perf_counter()
     t_first: float | None = None  # when this call's first step ended
     workers = default_loader_workers(configured=stage.loader_workers, device_type=device.type,
                                      num_cpus=stage.num_cpus)
-    prefetch = batch_loader(make_batch, start, stop, workers=workers, depth=2,
-                            pin_memory=device.type == "cuda")
+    try:
+        prefetch = batch_loader(make_batch, start, stop, workers=workers, depth=2,
+                                pin_memory=device.type == "cuda")
+    except BaseException:
+        log.close(failed=True)
+        raise
     benchmark = torch.backends.cudnn.benchmark
     torch.backends.cudnn.benchmark = device.type == "cuda"  # fixed crops: cuDNN times its kernels once, then reuses
+    failed = True
     try:
         for step, batch in prefetch:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
@@ -308,6 +326,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
             else:
                 bad_in_row = 0
                 optimizer.step()
+            lr = optimizer.param_groups[0]["lr"]  # the rate this step trained with (a host float: no sync)
             scheduler.step()
             done_steps = step + 1
             if t_first is None:
@@ -315,13 +334,20 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
             if ok:
                 last_loss = loss.detach()
                 ema = last_loss if ema is None else 0.9 * ema + 0.1 * last_loss  # device ops, no host sync
+            line = None
+            if log.due(done_steps):  # the host syncs of the curves happen on these steps only
+                line = log.line(done_steps, lr=lr, loss=loss.detach(), ema=ema, terms=terms,
+                                wait_s=prefetch.wait_s, model=model)
+                if replicas.report is not None:
+                    replicas.report(line)
             # no checkpoint right after a skipped step (the last good one stays the newest), except the final one
             if writer and ((ok and done_steps % stage.ckpt_every == 0) or done_steps == total):
                 if not _params_finite(model):
                     raise NumericalError(f"{objective.name}: the weights became non-finite by step {done_steps}; "
                                          f"not saved, the last good checkpoint in {out_dir} is kept")
-                path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer,
-                                            scheduler=scheduler, extra=dict(extra, step=done_steps), keep=stage.keep)
+                log.flush()  # before the checkpoint: a resume from it never lacks the lines up to its step
+                path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer, scheduler=scheduler,
+                                            extra=dict(extra, step=done_steps, loss_ema=_host(ema)), keep=stage.keep)
                 checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
                 if done_steps >= total:
                     write_stage_model(fs, model, extra, checkpoint=path, step=done_steps)
@@ -330,13 +356,15 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                                        "loss": _host(ema), "checkpoint": split_location(path)[1]})
             if on_progress and (done_steps % stage.log_every == 0 or done_steps == stop):
                 rate = (time.perf_counter() - t_loop) / max(1, done_steps - start)
-                ema_host = _host(ema)
+                ema_host = _host(ema) if line is None else line["loss_ema"]
                 on_progress(Progress(objective.name, done_steps, total, math.nan if ema_host is None else ema_host,
                                      rate * (total - done_steps),
                                      {k: float(v) for k, v in terms.items()}, done_steps >= total))
+        failed = False
     finally:
         torch.backends.cudnn.benchmark = benchmark
         prefetch.close()
+        log.close(failed=failed)
     t_end = time.perf_counter()
     # last_loss is the smoothed loss the progress log and state.json show (the raw last step is noisier)
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints,

@@ -1,7 +1,8 @@
 """A matrix of bad inputs walked through every CLI entry point (run, teachers, label, student, finetune, ablate,
-eval, infer; bench takes no inputs): each is refused with exit code 2 and one paragraph ``distillflow CMD: error:``
-naming the file or value, no traceback, nothing on stdout, nothing written, and Ray never started (every check
-happens before it). In-process through ``orchestrator.cli.main``; Ray's start is replaced by a failure."""
+eval, infer, config; bench takes no inputs): each is refused with exit code 2 and one paragraph
+``distillflow CMD: error:`` naming the file or value, no traceback, nothing on stdout, nothing written, and Ray never
+started (every check happens before it). In-process through ``orchestrator.cli.main``; Ray's start is replaced by a
+failure."""
 
 from __future__ import annotations
 
@@ -193,6 +194,14 @@ def _cases(ns) -> dict:
                                        f"frames:{ns.frames_small}"], ["16×12", "minimum side"])
     cases["ablate-arch-foo"] = (["ablate", *tiny, "--run-dir", str(runs / "ablate-arch"), "--set",
                                  "model.arch=foo"], ["model.arch = 'foo'"])
+    # config (prints the resolved config: only what resolving it checks)
+    cases["config-config-random-bytes"] = (["config", "--config", str(ns.config_bytes)],
+                                           [str(ns.config_bytes), "not a text file"])
+    cases["config-config-is-a-folder"] = (["config", "--config", str(ns.outdir)], [str(ns.outdir), "is a folder"])
+    cases["config-width-0"] = (["config", "--set", "model.width=0"], ["model.width = 0", "out of range"])
+    cases["config-arch-foo"] = (["config", "--set", "model.arch=foo"], ["model.arch = 'foo'", "irr_pwc"])
+    cases["config-run-dir"] = (["config", "--run-dir", str(runs / "config")], ["--run-dir", "--config RUN/config.yaml"])
+    cases["label-teachers"] = (pipe("label", "teachers", "--teachers", "3"), ["--teachers", "`distillflow teachers`"])
     # eval
     cases["eval-zero-byte-frame"] = (evaluate(f"middlebury:{ns.mb_zero}"), ["frame10.png", "empty (0 bytes)"])
     cases["eval-zero-byte-kitti-flow"] = (evaluate(f"kitti2015:{ns.kitti}"), ["flow_occ", "000000_10.png",
@@ -231,7 +240,7 @@ def _cases(ns) -> dict:
     return cases
 
 
-ENTRY_POINTS = (*PIPELINE, "ablate", "eval", "infer")
+ENTRY_POINTS = (*PIPELINE, "ablate", "eval", "infer", "config")
 
 
 def _snapshot(root: Path) -> dict:

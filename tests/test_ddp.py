@@ -29,6 +29,8 @@ from distillflow.orchestrator.rundir import RunDirectory
 from distillflow.tasks import checkpoint as ckpt
 from distillflow.tasks.config import load_config
 from distillflow.tasks.stages import ShardStream, StudentObjective, TeacherObjective, open_training_data, train_teacher
+from distillflow.tasks import curves
+from distillflow.tasks.storage import RunFS
 from distillflow.tasks.train import Replicas, read_state
 from tests.ray_helpers import wait_for
 
@@ -103,6 +105,8 @@ def test_two_worker_teachers_and_student_run_end_to_end_and_a_rerun_reuses_them(
         assert [s for s, _ in found] == steps  # rank 0 alone wrote them: one per ckpt_every, sidecars valid
         assert all(ckpt.verify_checkpoint(p) for _, p in found)
         assert read_state(folder)["finished"]
+        lines = curves.read_metrics(RunFS.open(folder))  # rank 0 alone wrote the curves: each step once
+        assert [line["step"] for line in lines] == list(range(1, steps[-1] + 1))
     # the two teachers are two runs (their own seeds), not one run written twice
     assert max_difference(pipeline.root / "teachers" / "t0" / ckpt.checkpoint_name(8),
                           pipeline.root / "teachers" / "t1" / ckpt.checkpoint_name(8)) > 0
@@ -155,6 +159,24 @@ def test_resuming_a_two_worker_run_with_one_worker_continues_its_sample_order(pi
     copy_checkpoint_to(t0, 2, tmp_path / "shifted")
     train_teacher(cfg, 0, tmp_path / "shifted", stop_after=2)
     assert max_difference(t0 / ckpt.checkpoint_name(4), tmp_path / "shifted" / ckpt.checkpoint_name(4)) > LR
+
+
+def test_each_line_of_the_curves_is_reported_through_ray_train(pipeline, ray_session, tmp_path):
+    """Teacher t0 resumed on 2 workers from the 2-worker run's step 6: every worker calls ray.train.report at each
+    line (Ray Train's barrier), a UserCallback on its controller relays rank 0's metrics to the group actor, and
+    they are the lines rank 0 alone wrote to metrics.jsonl."""
+    ray = ray_session
+    copy_checkpoint_to(pipeline.root / "teachers" / "t0", 6, tmp_path / "t0")
+    group = ddp.teacher_actor(pipeline.cfg, 0, str(tmp_path / "t0"), None)
+    try:
+        result = ray.get(group.train.remote(), timeout=300)
+        reports = wait_for(lambda: (lambda r: r if r["count"] >= 2 else None)(ray.get(group.train_reports.remote())),
+                           timeout=60, what="Ray Train's two reports relayed")
+    finally:
+        actors.kill([group])
+    lines = curves.read_metrics(RunFS.open(tmp_path / "t0"))
+    assert result["resumed_from"] == 6 and [line["step"] for line in lines] == [7, 8]
+    assert reports["count"] == 2 and reports["last"] == lines[-1]
 
 
 @pytest.mark.slow
@@ -213,3 +235,23 @@ def test_workers_must_split_the_global_batch_and_do_not_change_the_stage_hash():
     two = load_config(preset="tiny", overrides=["student.workers=2"])
     for section in ("teacher", "student"):  # a run resumes with another worker count (same samples per step)
         assert config_hash(one, section=section) == config_hash(two, section=section)
+
+
+def test_ray_trains_failure_policy_is_bounded_by_ray_max_failures(ray_session):
+    """Every failure Ray Train retries is counted up to ray.max_failures (its default retries a worker group that
+    cannot start for ever); a group that could not start ends the command with a ConfigError naming the stage."""
+    from ray.train.v2._internal.exceptions import WorkerGroupStartupTimeoutError
+    from ray.train.v2.api.exceptions import ControllerError
+
+    from distillflow.orchestrator.ddp import _user_error, failure_config, restarts
+    from distillflow.tasks.errors import ConfigError
+
+    cfg = load_config(preset="tiny", overrides=["ray.max_failures=2", "student.workers=2"])
+    policy = failure_config(cfg)
+    assert (policy.max_failures, policy.controller_failure_limit, policy.max_preemption_failures) == (2, 2, 2)
+    assert restarts(cfg) == {"max_restarts": 2, "max_task_retries": 2}
+    assert failure_config(load_config(preset="tiny")).controller_failure_limit == 3  # never -1 (infinite)
+    error = _user_error(ControllerError(WorkerGroupStartupTimeoutError(num_workers=2)), stage="student", cfg=cfg)
+    assert isinstance(error, ConfigError)
+    assert "stage student: Ray Train could not start its 2 workers (student.workers)" in str(error)
+    assert "in 3 tries (ray.max_failures = 2)" in str(error)

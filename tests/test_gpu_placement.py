@@ -149,3 +149,24 @@ def test_gpu_workers_are_reused_only_where_a_worker_always_gets_the_same_gpu(ray
     """No node with more than one GPU and no autoscaling: labelling workers (and their ensembles) are reused."""
     assert gpu_workers_reusable(load_config(preset="tiny"))
     assert not gpu_workers_reusable(load_config(preset="tiny", overrides=["ray.resource_wait_s=60"]))
+
+
+def test_a_data_parallel_stage_larger_than_the_cluster_is_refused_at_once(ray_session, tmp_path, capsys):
+    """The reproduced hang: a 2-worker student (2 CPUs a worker) on a 2-CPU Ray used to retry its worker group's
+    start for ever; the pre-flight counts the workers of a group (and every teacher's group) and refuses it before
+    any work, naming the stage and what it asks."""
+    from distillflow.orchestrator.cli import main as cli
+    from distillflow.orchestrator.resources import stage_bundles
+
+    over = ["--set", "teacher.count=1", "--set", "teacher.workers=2", "--set", "student.workers=2"]
+    cfg = load_config(preset="tiny", overrides=[o for o in over if o != "--set"])
+    assert stage_bundles(cfg, "run") == {"teachers": 2, "labels": 1, "student": 2, "eval": 1}
+    assert stage_bundles(load_config(preset="tiny", overrides=["teacher.workers=2"]), "teachers") == {"teachers": 4}
+    t0 = time.monotonic()
+    code = cli(["run", "--preset", "tiny", "--run-dir", str(tmp_path / "run"), "--no-progress", *over])
+    assert code == 2 and time.monotonic() - t0 < 60
+    err = capsys.readouterr().err
+    assert "stage student starts 2 data-parallel workers at once (student.workers = 2), each asking for 2 CPU" in err
+    assert "the nodes hold 1 of them" in err and not (tmp_path / "run" / "teachers").exists()
+    # the teachers alone fit (1 teacher × 2 workers × 1 CPU on 2 CPUs)
+    check_cluster_resources(cfg, "teachers")

@@ -88,9 +88,15 @@ def test_a_source_tree_shipped_as_working_dir_runs_its_own_code(tmp_path):
 def test_the_wheel_in_a_fresh_environment_provides_only_distillflow_and_predicts(tmp_path):
     """``pip wheel`` + a non-editable install into a new venv: ``pip show -f`` lists nothing but ``distillflow``,
     the console script runs, and a prediction works from a folder that is not the repository."""
-    wheels = tmp_path / "wheels"
+    import shutil
+
+    source, wheels = tmp_path / "source", tmp_path / "wheels"  # built from a copy: setuptools writes build/ beside it
+    for folder in (*OLD_TOP_LEVEL, "distillflow"):
+        shutil.copytree(REPO / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy2(REPO / name, source / name)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
-                    str(wheels), str(REPO)], check=True, env=_env(), capture_output=True, timeout=300)
+                    str(wheels), str(source)], check=True, env=_env(), capture_output=True, timeout=300)
     wheel = next(wheels.glob("distillflow-*.whl"))
     venv = tmp_path / "fresh"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)

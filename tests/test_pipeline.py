@@ -66,6 +66,25 @@ def test_tiny_run_leaves_every_artifact(tiny_run):
     assert (tiny_run / "report.md").read_text().count("| synthetic") == len(report["results"])
     assert list((tiny_run / "vis").glob("*.png"))
     assert not [p for p in tiny_run.rglob(".tmp-*")]
+    # a run that learnt trips no degenerate-training guard (tests/test_guards.py has the runs that do); the label
+    # statistics the guards read are in the manifest
+    assert report["warnings"] == [] and "Warnings" not in (tiny_run / "report.md").read_text()
+    assert all(s["flow_px"] > 0.1 and 0 < s["confident_fw"] < 1 for s in manifest["shards"])
+
+
+def test_every_stage_leaves_its_curves_and_the_report_links_their_picture(tiny_run):
+    """metrics.jsonl in each teacher's and the student's folder, one line per log_every step; RUN/vis/curves.png
+    drawn from them (two rows: the teachers, the student) and linked from report.md."""
+    import cv2
+
+    for folder, steps in (("teachers/t0", 30), ("teachers/t1", 30), ("student", 20)):
+        lines = [json.loads(t) for t in (tiny_run / folder / "metrics.jsonl").read_text().splitlines()]
+        assert [line["step"] for line in lines] == list(range(5, steps + 1, 5)), folder
+        assert all(np.isfinite(line["loss_ema"]) and line["lr"] > 0 for line in lines)
+    picture = cv2.imread(str(tiny_run / "vis" / "curves.png"))
+    assert picture is not None and picture.shape[0] > 400
+    assert _report(tiny_run)["curves"] == "vis/curves.png"
+    assert "![training curves](vis/curves.png)" in (tiny_run / "report.md").read_text()
 
 
 def test_rerun_recomputes_nothing(tiny_run):

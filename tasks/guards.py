@@ -1,0 +1,159 @@
+"""Degenerate-training guards: a stage that ran without learning is named, with its figure and what to try.
+
+The failure they catch (seen on a user's own frames with settings sized for other data): teachers whose loss stays
+flat predict (near) zero flow; a zero flow passes the fw-bw check everywhere, so every pseudo-label is confident;
+the student copies them and its loss reaches 0 — a zero-flow model, reported only by the final table. Each check
+reads what the stage already left (``metrics.jsonl``, the label manifest's per-shard statistics), so a rerun of a
+finished run checks again at no cost:
+
+- teachers: the smoothed loss did not fall during the warm-up (:func:`check_loss_fell`), or their flow on the
+  training frames collapsed to (near) zero (:func:`check_flow_collapsed`);
+- labels: the ensemble's flow on the training frames is (near) zero (:func:`check_label_flow`), or the confident
+  share of the labels is 0 % or 100 % (:func:`check_confident_share`);
+- student: its flow collapsed (:func:`check_flow_collapsed`), or its smoothed loss ends at the floor of an exact
+  copy of its labels (:func:`check_loss_not_zero`; ψ(0) > 0 makes that floor 4·0.01^0.4 ≈ 0.63, not 0).
+
+Thresholds and the action (``warn`` or ``stop``) are the config's ``guards`` section.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+from distillflow.tasks.errors import DistillFlowError
+
+#: what to try when the teachers do not learn on the user's data
+TRY_TEACHERS = ("try crops sized for your frames (teacher.crop, e.g. about 40 % of each side), starting the "
+                "teachers from a trained model (teacher.init_checkpoint, e.g. the demo's RUN/teachers/t0), more steps "
+                "(teacher.steps) or another learning rate (teacher.optim.lr)")
+
+
+class DegenerateTrainingError(DistillFlowError):
+    """A guard found a stage that did not learn, and ``guards.on_degenerate`` is ``stop``."""
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One degenerate-training finding: the stage, the guard's name, the figure and the message."""
+
+    stage: str
+    guard: str
+    value: float
+    message: str
+
+    def as_dict(self) -> dict:
+        """JSON-able form for report.json."""
+        return {"stage": self.stage, "guard": self.guard, "value": self.value, "message": self.message}
+
+
+def _losses(lines: Sequence[dict], key: str = "loss_ema") -> list[tuple[int, float]]:
+    """``(step, value of key)`` of a stage's metrics lines that have a finite one (skipped steps have none)."""
+    out = []
+    for line in lines:
+        value = line.get(key)
+        if isinstance(value, (int, float)) and value == value:
+            out.append((int(line["step"]), float(value)))
+    return out
+
+
+def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min_drop: float,
+                    min_points: int = 10) -> Finding | None:
+    """A teacher whose loss fell by no more than ``min_drop`` (a share) from the first fifth of its warm-up's logged
+    steps to the last fifth (means of the raw step losses: the photometric loss on all pixels, Lpho without the
+    occlusion mask, the same objective throughout the warm-up) has not learnt. Needs ``min_points`` logged steps in
+    the warm-up; fewer are not judged."""
+    points = [(s, v) for s, v in _losses(lines, "loss") if s <= warmup_steps]
+    if len(points) < min_points:
+        return None
+    k = len(points) // 5
+    first = sum(v for _, v in points[:k]) / k
+    last = sum(v for _, v in points[-k:]) / k
+    drop = (first - last) / abs(first) if first else 0.0
+    if drop > min_drop:
+        return None
+    return Finding(stage, "loss_fell", drop,
+                   f"{stage}: the loss did not fall during the warm-up ({first:.4f} over its first logged steps → "
+                   f"{last:.4f} by step {points[-1][0]}, {100 * drop:+.1f} %, not more than guards.min_loss_drop = "
+                   f"{100 * min_drop:g} %): the teacher is not learning on this data; {TRY_TEACHERS}")
+
+
+def check_label_flow(shards: Sequence[dict], *, stage: str, min_flow_px: float) -> Finding | None:
+    """The ensemble's mean flow magnitude over the training frames (the manifest's per-shard ``flow_px``, weighted
+    by rows) below ``min_flow_px``: the teachers predict no motion, and a student of these labels learns none."""
+    rows = [(s["rows"], s["flow_px"]) for s in shards if "flow_px" in s and s.get("rows")]
+    if not rows:
+        return None
+    mean = sum(n * v for n, v in rows) / sum(n for n, _ in rows)
+    if mean >= min_flow_px:
+        return None
+    return Finding(stage, "label_flow", mean,
+                   f"{stage}: the teachers' flow on the training frames is near zero (mean |flow| {mean:.3f} px over "
+                   f"{sum(n for n, _ in rows)} pairs, below guards.min_flow_px = {min_flow_px}): the pseudo-labels "
+                   f"say nothing moves, and a student trained on them learns a zero-flow model. Unless your frames "
+                   f"really are still, {TRY_TEACHERS}")
+
+
+def check_confident_share(shards: Sequence[dict], *, stage: str, margin: float) -> Finding | None:
+    """The confident share of the pseudo-labels (mean of the fw-bw confidence M = 1 − O) at most ``margin`` or at
+    least 1 − ``margin``: every pixel occluded, or none (a zero flow passes the fw-bw check everywhere)."""
+    rows = [(s["rows"], s["confident_fw"]) for s in shards if "confident_fw" in s and s.get("rows")]
+    if not rows:
+        return None
+    share = sum(n * v for n, v in rows) / sum(n for n, _ in rows)
+    if margin < share < 1 - margin:
+        return None
+    why = ("every pixel passes the fw-bw check, which a (near) zero flow does everywhere" if share >= 1 - margin
+           else "every pixel fails the fw-bw check: the forward and backward flows disagree everywhere")
+    return Finding(stage, "confident_share", share,
+                   f"{stage}: {100 * share:.2f} % of the pseudo-label pixels are confident: {why}, so the labels "
+                   f"carry no occlusion information (expected a share strictly between {100 * margin:g} % and "
+                   f"{100 * (1 - margin):g} %, guards.confident_margin); {TRY_TEACHERS}")
+
+
+def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: float) -> Finding | None:
+    """A model whose mean |flow| on its training batches (the ``flow_px`` term of its metrics, the mean of the last
+    fifth of the logged steps) is below ``min_flow_px`` predicts no motion on the training frames."""
+    points = [(int(ln["step"]), float(ln["terms"]["flow_px"])) for ln in lines
+              if isinstance(ln.get("terms"), dict) and isinstance(ln["terms"].get("flow_px"), (int, float))]
+    if not points:
+        return None
+    tail = points[-max(1, len(points) // 5):]
+    mean = sum(v for _, v in tail) / len(tail)
+    if mean >= min_flow_px:
+        return None
+    return Finding(stage, "flow_collapsed", mean,
+                   f"{stage}: the flow collapsed to (near) zero on the training frames (mean |flow| {mean:.3f} px over "
+                   f"the last logged steps, up to step {tail[-1][0]}, below guards.min_flow_px = {min_flow_px}). "
+                   f"Unless your frames really are still, {TRY_TEACHERS}")
+
+
+def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float,
+                        floor: float = 0.0) -> Finding | None:
+    """A student whose smoothed loss ends within ``min_loss`` of its ``floor`` (the loss of an exact copy of its
+    targets: ψ(0) = 0.01^0.4 per term, :func:`tasks.stages.student_loss_floor`) reproduces them exactly: with
+    pseudo-labels that happens when they are (near) zero flow, and the model then predicts none."""
+    points = _losses(lines)
+    if not points:
+        return None
+    step, last = points[-1]
+    if last - floor >= min_loss:
+        return None
+    return Finding(stage, "loss_zero", last - floor,
+                   f"{stage}: the loss ended at {last:.5f} by step {step}, {last - floor:.2e} above the floor of an "
+                   f"exact copy of its targets ({floor:.4f}; guards.min_student_loss = {min_loss:g}): the model "
+                   f"reproduces its pseudo-labels exactly, which labels of (near) zero flow allow — see the labels' "
+                   f"warnings; {TRY_TEACHERS}")
+
+
+def act(findings: Sequence[Finding], *, on_degenerate: str, warn) -> list[dict]:
+    """Warn of each finding (``warn(message)``) and return them as dicts; with ``on_degenerate = stop`` raise
+    :class:`DegenerateTrainingError` after the warnings. The stage's outputs stay, so once the settings are
+    changed the same command continues."""
+    for finding in findings:
+        warn(f"degenerate training: {finding.message}")
+    if findings and on_degenerate == "stop":
+        raise DegenerateTrainingError(
+            f"stopped by guards.on_degenerate = stop: {findings[0].message}. Everything written so far is kept: "
+            f"change the settings and run the same command again (or set guards.on_degenerate=warn to go on)")
+    return [f.as_dict() for f in findings]

@@ -1,0 +1,132 @@
+"""Degenerate-training guards (tasks/guards.py): each one triggers on what a stage that learnt nothing leaves, and
+stays quiet on a stage that learnt; a tiny run built to learn nothing is named in its log and report."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from distillflow.tasks import guards
+from distillflow.tasks.config import load_config
+from distillflow.tasks.stages import student_loss_floor
+
+from tests.ray_helpers import PYTHON, REPO, short_temp_dir, subprocess_env
+
+
+def _lines(losses, *, flow_px=None, key="loss") -> list[dict]:
+    """metrics.jsonl lines for steps 1..n with these losses (and flow_px terms)."""
+    out = []
+    for i, value in enumerate(losses, start=1):
+        line = {"step": i, key: float(value), "loss_ema": float(value), "terms": {}}
+        if flow_px is not None:
+            line["terms"]["flow_px"] = float(flow_px[i - 1] if np.ndim(flow_px) else flow_px)
+        out.append(line)
+    return out
+
+
+def test_loss_fell_flags_a_flat_or_rising_warmup_and_not_a_falling_one():
+    rng = np.random.default_rng(0)
+    flat = 6.5 + 0.5 * (-1.0) ** np.arange(40)  # step-to-step noise, the same level throughout
+    rising = np.linspace(6.0, 6.3, 40) + 0.3 * rng.standard_normal(40)
+    falling = np.linspace(7.0, 6.0, 40) + 0.1 * rng.standard_normal(40)
+    for losses in (flat, rising):
+        found = guards.check_loss_fell(_lines(losses), stage="teachers: t0", warmup_steps=40, min_drop=0.0)
+        assert found is not None and found.guard == "loss_fell" and "teachers: t0" in found.message
+        assert "teacher.crop" in found.message and "guards.min_loss_drop" in found.message
+    assert guards.check_loss_fell(_lines(falling), stage="t0", warmup_steps=40, min_drop=0.0) is None
+    # only the warm-up counts, and a warm-up with fewer than 10 logged steps is not judged
+    assert guards.check_loss_fell(_lines(np.r_[falling[:20], flat]), stage="t0", warmup_steps=20,
+                                  min_drop=0.0) is None
+    assert guards.check_loss_fell(_lines(flat[:9]), stage="t0", warmup_steps=40, min_drop=0.0) is None
+    # steps the NaN guard skipped have no loss and are left out
+    lines = _lines(falling)
+    lines[3]["loss"] = None
+    assert guards.check_loss_fell(lines, stage="t0", warmup_steps=40, min_drop=0.0) is None
+
+
+def test_flow_collapsed_reads_the_last_fifth_of_the_logged_flow():
+    collapsed = _lines([6.0] * 20, flow_px=[3.0] * 10 + [0.01] * 10)
+    found = guards.check_flow_collapsed(collapsed, stage="student", min_flow_px=0.1)
+    assert found is not None and found.guard == "flow_collapsed" and math.isclose(found.value, 0.01)
+    moving = _lines([6.0] * 20, flow_px=[0.01] * 10 + [2.5] * 10)
+    assert guards.check_flow_collapsed(moving, stage="student", min_flow_px=0.1) is None
+    assert guards.check_flow_collapsed(_lines([6.0] * 5), stage="student", min_flow_px=0.1) is None  # no figure
+
+
+def test_label_guards_read_the_manifest_statistics_weighted_by_rows():
+    zero = [{"rows": 4, "flow_px": 0.01, "confident_fw": 0.97}, {"rows": 4, "flow_px": 0.03, "confident_fw": 0.98}]
+    found = guards.check_label_flow(zero, stage="pseudo-labels", min_flow_px=0.1)
+    assert found is not None and math.isclose(found.value, 0.02) and "8 pairs" in found.message
+    moving = [{"rows": 4, "flow_px": 2.0, "confident_fw": 0.8}, {"rows": 1, "flow_px": 0.0, "confident_fw": 0.8}]
+    assert guards.check_label_flow(moving, stage="pseudo-labels", min_flow_px=0.1) is None
+    assert guards.check_label_flow([{"rows": 4, "name": "old"}], stage="l", min_flow_px=0.1) is None  # no stats
+    for share, word in ((1.0, "passes"), (0.0, "fails")):
+        found = guards.check_confident_share([{"rows": 3, "confident_fw": share}], stage="pseudo-labels",
+                                             margin=0.001)
+        assert found is not None and found.guard == "confident_share" and word in found.message
+    assert guards.check_confident_share(moving, stage="pseudo-labels", margin=0.001) is None
+
+
+def test_student_loss_at_the_floor_of_an_exact_copy():
+    cfg = load_config(preset="tiny")
+    floor = student_loss_floor(cfg)
+    assert math.isclose(floor, 4 * 0.01 ** 0.4, rel_tol=1e-6)  # ψ(0) per component and direction
+    assert student_loss_floor(load_config(preset="tiny", overrides=["student.variant=1"])) is None
+    copied = _lines(np.linspace(1.0, floor + 0.001, 20), key="loss_ema")
+    found = guards.check_loss_not_zero(copied, stage="student", min_loss=0.01, floor=floor)
+    assert found is not None and found.guard == "loss_zero" and "exact copy" in found.message
+    learning = _lines(np.linspace(1.5, floor + 0.4, 20), key="loss_ema")
+    assert guards.check_loss_not_zero(learning, stage="student", min_loss=0.01, floor=floor) is None
+
+
+def test_act_warns_and_lists_or_stops():
+    finding = guards.Finding("teachers: t0", "flow_collapsed", 0.01, "teachers: t0: the flow collapsed")
+    said = []
+    assert guards.act([finding], on_degenerate="warn", warn=said.append) == [finding.as_dict()]
+    assert said == ["degenerate training: teachers: t0: the flow collapsed"]
+    with pytest.raises(guards.DegenerateTrainingError, match="guards.on_degenerate = stop.*run the same command"):
+        guards.act([finding], on_degenerate="stop", warn=said.append)
+    assert guards.act([], on_degenerate="stop", warn=said.append) == []
+
+
+def _cli(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=subprocess_env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+#: a tiny run that cannot learn: one teacher whose learning rate is (practically) zero, every step logged
+FROZEN = ("--set", "teacher.count=1", "--set", "teacher.optim.lr=1e-12", "--set", "teacher.log_every=1",
+          "--set", "teacher.warmup_fraction=0.9", "--set", "student.log_every=1")
+
+
+@pytest.mark.slow
+def test_a_tiny_run_that_learns_nothing_is_named_in_the_log_and_the_report():
+    run_dir = Path(short_temp_dir("guards")) / "run"
+    proc = _cli("run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *FROZEN)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((run_dir / "report.json").read_text())
+    found = {(w["stage"], w["guard"]) for w in report["warnings"]}
+    assert {("teachers: t0", "loss_fell"), ("teachers: t0", "flow_collapsed"), ("pseudo-labels", "label_flow"),
+            ("student", "flow_collapsed")} <= found, found
+    assert "degenerate training: pseudo-labels: the teachers' flow on the training frames is near zero" in \
+        proc.stdout + proc.stderr
+    assert "## Warnings: degenerate training" in (run_dir / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_stop_ends_the_run_after_the_stage_and_keeps_what_it_wrote():
+    run_dir = Path(short_temp_dir("guards")) / "run"
+    proc = _cli("teachers", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *FROZEN,
+                "--set", "guards.on_degenerate=stop")
+    assert proc.returncode == 2
+    assert "stopped by guards.on_degenerate = stop: teachers: t0:" in proc.stderr
+    assert (run_dir / "teachers" / "t0" / "model.pt").is_file()  # the finished teacher stays
+    # the guards change no weight: with warn the same command reuses the teacher and goes on
+    again = _cli("teachers", "--run-dir", str(run_dir), "--no-progress", *FROZEN, "--set", "guards.on_degenerate=warn")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert json.loads(again.stdout)["t0"]["status"] == "reused"
