@@ -372,10 +372,13 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                        loop_s=t_end - (t_first or t_end), data_wait_first_s=prefetch.wait_first_s)
 
 
-def write_stage_model(fs, model: torch.nn.Module, extra: dict, *, checkpoint: str, step: int) -> str:
-    """The finished stage's weights-only ``model.pt`` beside its checkpoints (see :mod:`tasks.export`)."""
+def write_stage_model(fs, model: torch.nn.Module, extra: dict, *, checkpoint: str, step: int) -> str | None:
+    """The finished stage's weights-only ``model.pt`` beside its checkpoints (see :mod:`tasks.export`); None for a
+    network that names no ``arch``/``width`` (a model of the caller's own, which load_model could not rebuild)."""
     from distillflow.tasks.export import MODEL_FILE, model_record, save_model_file
 
+    if extra.get("arch") is None or extra.get("width") is None:
+        return None
     record = model_record(model.state_dict(), arch=extra["arch"], width=extra["width"],
                           input_norm=extra["input_norm"], alpha1=extra.get("alpha1", 0.01),
                           alpha2=extra.get("alpha2", 0.5),

@@ -101,7 +101,8 @@ def _cli(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
 
 #: a tiny run that cannot learn: one teacher whose learning rate is (practically) zero, every step logged
 FROZEN = ("--set", "teacher.count=1", "--set", "teacher.optim.lr=1e-12", "--set", "teacher.log_every=1",
-          "--set", "teacher.warmup_fraction=0.9", "--set", "student.log_every=1")
+          "--set", "teacher.warmup_fraction=0.9", "--set", "student.log_every=1", "--set", "student.steps=6",
+          "--set", "student.ckpt_every=3", "--set", "eval_data=['synthetic?split=test&n=2&size=64x96']")
 
 
 @pytest.mark.slow
