@@ -259,6 +259,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
             raise ConfigError("--program and --size go together: the program is exported for one input size, e.g. "
                               "--program model.pt2 --size 384x1280")
         size = parse_size(args.size, flag="--size")
+    if size is not None:  # checked on the source's network before anything is written
+        min_side = getattr(load_model(args.source, device="cpu").network, "min_size", 1)
+        if min(size) < min_side or args.batch < 1:
+            raise ConfigError(f"--size {args.size} --batch {args.batch}: this network takes sides of at least "
+                              f"{min_side} pixels and a batch of at least 1; export the program for a larger size")
     written = export_checkpoint(args.source, args.output)
     model = load_model(written, device="cpu")  # the file just written, read back and checked like a user's
     print(f"wrote {written} ({model.info['arch']}, width {model.info['width']}, step "

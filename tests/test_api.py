@@ -177,8 +177,11 @@ def test_export_command_writes_a_model_file_and_a_program_that_give_the_checkpoi
     assert cli_main(["export", str(source), "-o", str(tmp_path / "x.pt"), "--program", str(tmp_path / "x.pt2"),
                      "--size", "64by96"]) == 2
     assert cli_main(["export", str(source), "-o", str(source)]) == 2
+    assert cli_main(["export", str(source), "-o", str(tmp_path / "x.pt"), "--program", str(tmp_path / "x.pt2"),
+                     "--size", "16x16"]) == 2
     err = capsys.readouterr().err
     assert "--program and --size go together" in err and "is not a size" in err and "input of this command" in err
+    assert "sides of at least 32 pixels" in err
     assert not (tmp_path / "x.pt").exists()
 
 
