@@ -70,10 +70,6 @@ def gpu_workers_reusable(cfg: Config) -> bool:
     return cfg.ray.resource_wait_s == 0 and all(n.get("GPU", 0.0) <= 1 for n in _nodes())
 
 
-def _fits(ask: dict[str, float], node: dict[str, float]) -> bool:
-    return _room(ask, node) >= 1
-
-
 def _room(ask: dict[str, float], node: dict[str, float]) -> int:
     """How many bundles ``ask`` one node holds at once."""
     asked = {k: v for k, v in ask.items() if v > 0}

@@ -20,7 +20,7 @@ import torch
 
 from distillflow.models import build_model
 from distillflow.tasks import checkpoint as ckpt
-from distillflow.tasks.errors import CheckpointError, DataError, InputError
+from distillflow.tasks.errors import CheckpointError, InputError
 from distillflow.tasks.occlusion import fb_occlusion
 from distillflow.tasks.sample import FlowSample
 from distillflow.tasks.train import choose_device, predict_pair
@@ -261,9 +261,6 @@ class FlowModel:
     def predict_both(self, img1: np.ndarray, img2: np.ndarray) -> dict[str, np.ndarray]:
         """Forward and backward flow of one pair of H×W×3 frames at full resolution and their fw-bw occlusion:
         {"flow", "flow_bw", "occ", "occ_bw"} as NumPy arrays (H×W×2 float32, H×W bool)."""
-        if img1.shape != img2.shape:
-            raise DataError(f"the two frames have different sizes {img1.shape[:2]} and {img2.shape[:2]}; "
-                            f"both frames of a pair must have the same height and width")
         fw, bw, occ_fw, occ_bw = self.flows(as_frames(img1, "img1")[0], as_frames(img2, "img2")[0])
         as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
         return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
