@@ -154,7 +154,7 @@ def write_kitti_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarra
     encoded = np.clip(np.rint(finite * KITTI_SCALE + KITTI_OFFSET), 0, 65535).astype(np.uint16)
     encoded[~valid] = int(KITTI_OFFSET)
     bgr = np.stack([valid.astype(np.uint16), encoded[..., 1], encoded[..., 0]], axis=-1)
-    atomic_write_bytes(path, _encode(bgr, ".png", where=str(path)))
+    atomic_write_bytes(path, encode_bgr(bgr, ".png", where=str(path)))
 
 
 # ---------------------------------------------------------------- PFM
@@ -271,10 +271,10 @@ def encode_image(image: np.ndarray, suffix: str = ".png", *, where: str = "an im
         raise ValueError(f"image dtype must be float, bool, uint8 or uint16, got {img.dtype}")
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    return _encode(img, suffix, where=where)
+    return encode_bgr(img, suffix, where=where)
 
 
-def _encode(img: np.ndarray, suffix: str, *, where: str) -> bytes:
+def encode_bgr(img: np.ndarray, suffix: str, *, where: str) -> bytes:
     """Encode ``img`` (cv2 channel order) with the codec for ``suffix``."""
     try:
         ok, buf = cv2.imencode(suffix, img)

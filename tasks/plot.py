@@ -227,7 +227,6 @@ def curves_png(stages: dict[str, dict[str, list[dict]]]) -> bytes | None:
     figure = curves_figure(stages)
     if figure is None:
         return None
-    ok, data = cv2.imencode(".png", figure)
-    if not ok:
-        raise RuntimeError("OpenCV could not encode the curves figure as PNG")
-    return data.tobytes()
+    from distillflow.tasks.flow_io import encode_bgr
+
+    return encode_bgr(figure, ".png", where="the training curves figure")
