@@ -26,7 +26,7 @@ def loader_rate(paths: Sequence[str], *, workers: int, crop: tuple[int, int], ba
     objective = StudentObjective(cfg, ShardStream(list(paths), seed=seed, cache_mb=0), seed=seed)
     steps = epochs * len(objective.stream) // batch
     loader = batch_loader(objective.make_batch, 0, steps, workers=workers, wire=True,
-                          counters=objective.stream.counters)
+                          counters=objective.stream.counters, group=objective.step_group)
     arrivals = []
     try:
         for _ in loader:
@@ -63,7 +63,7 @@ def bench_worker_scaling(settings: BenchSettings, *, workdir: str | Path) -> dic
             "worker_scaling": paired_ratio(rate[2], rate[1]),
             "decodes_per_shard_per_epoch": max(run["decodes_per_shard_per_epoch"] for rs in runs.values()
                                                for run in rs),
-            # every worker that builds a step from a shard reads and sha256-checks its bytes (not decodes them)
+            # the workers own whole shards: each shard's bytes read and sha256-checked once an epoch in all
             "reads_per_shard_per_epoch_2_workers": median([run["reads_per_shard_per_epoch"] for run in runs[2]])}
 
 

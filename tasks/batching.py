@@ -8,7 +8,9 @@ Batches are built ahead of the step (:func:`batch_loader`): by a background thre
 (``loader_workers = 0``), or by that many worker processes (a torch ``DataLoader`` over the steps, each worker
 building whole batches, delivered in step order). Since a batch is a function of its step only, the batches are
 the same with any number of workers, and resume stays bitwise. A worker decodes only the shard rows of its own
-steps (:class:`tasks.stages.ShardStream` decodes row by row), so each row is decoded once per epoch in all.
+steps (:class:`tasks.stages.ShardStream` decodes row by row), so each row is decoded once per epoch in all; when
+the objective names the shard of each step, the workers own whole shards (:class:`SpanLoader`), so each shard is
+also read once per epoch in all.
 
 On the way to the device a batch travels in the narrowest dtype that holds it exactly (:func:`to_wire`: 0/1 masks
 and multiples of 1/255 as uint8, float16-exact values as float16), pinned when the device is CUDA, and is widened
@@ -336,6 +338,139 @@ class WorkerLoader:
             it._shutdown_workers()
 
 
+def step_spans(group: Callable[[int], object], start: int, stop: int) -> Iterator[tuple[int, int]]:
+    """The runs ``(first, end)`` of consecutive steps in ``start..stop-1`` whose ``group`` (e.g. the shard of the
+    step's first sample) is the same, in step order."""
+    first, key = start, None
+    for step in range(start, stop):
+        here = group(step)
+        if step > first and here != key:
+            yield first, step
+            first = step
+        key = here
+    if stop > first:
+        yield first, stop
+
+
+def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict] | None, wid: int,
+                 tasks, results) -> None:
+    """A span worker's loop: build every step of each span it is given, in order, until it is given None."""
+    _worker_init(wid)
+    while (span := tasks.get()) is not None:
+        for step in range(*span):
+            try:
+                batch, exc = make_batch(step), None
+            except Exception as err:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
+                batch, exc = None, err
+            results.put((wid, step, batch, exc, counters() if counters else None))
+
+
+class SpanLoader:
+    """Builds the batches of steps ``start..stop-1`` in ``workers`` processes that each own whole spans of steps
+    (:func:`step_spans` of ``group``: the steps that read one shard), delivered in step order.
+
+    A span goes to the worker with the fewest spans still to build, so each shard is read by one worker an epoch (a
+    batch that straddles two shards reads the second one too), not by every worker. At most ``workers + 1`` spans
+    are in flight (handed out and not yet all delivered): the batches built ahead of the consumer are bounded by
+    ``(workers + 1) × `` the longest span. ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s.
+    """
+
+    _waited = Prefetcher._waited
+
+    def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int,
+                 group: Callable[[int], object], pin_memory: bool = False,
+                 counters: Callable[[], dict] | None = None):
+        if workers < 1:
+            raise ValueError(f"SpanLoader needs at least 1 worker, got {workers}")
+        context = _worker_context()
+        self.start, self.stop, self.pin_memory = start, stop, pin_memory
+        self.wait_s = self.wait_first_s = 0.0
+        self._counters: dict[int, dict] = {}
+        self._spans = step_spans(group, start, stop)
+        self._results = context.Queue()
+        self._tasks = [context.Queue() for _ in range(workers)]
+        self._procs = [context.Process(target=_span_worker, args=(make_batch, counters, w, self._tasks[w],
+                                                                  self._results), daemon=True)
+                       for w in range(workers)]
+        for proc in self._procs:
+            proc.start()
+        self._building: list[list[tuple[int, int]]] = [[] for _ in range(workers)]  # each worker's spans to build
+        self._flight: list[tuple[int, int]] = []  # spans handed out and not all delivered, in step order
+        self._stash: dict[int, tuple] = {}  # built batches not yet delivered, by step
+        self._closed = False
+
+    def _dispatch(self) -> None:
+        """Hand out spans while fewer than workers + 1 are in flight."""
+        while len(self._flight) < len(self._procs) + 1:
+            span = next(self._spans, None)
+            if span is None:
+                return
+            w = min(range(len(self._procs)), key=lambda i: len(self._building[i]))
+            self._building[w].append(span)
+            self._flight.append(span)
+            self._tasks[w].put(span)
+
+    def _receive(self, *, block: bool) -> bool:
+        """Take one built batch into the stash (waiting for it when ``block``); False when none was there."""
+        while True:
+            try:
+                wid, step, batch, exc, counters = self._results.get(timeout=1.0 if block else 0.0)
+                break
+            except queue.Empty:
+                if not block:
+                    return False
+                for w, proc in enumerate(self._procs):
+                    if self._building[w] and not proc.is_alive():
+                        first, end = self._building[w][0]
+                        raise RuntimeError(f"loader worker {w} (pid {proc.pid}) exited with code {proc.exitcode} "
+                                           f"while building steps {first}..{end - 1}; see its output above")
+        if counters is not None:
+            self._counters[wid] = counters
+        self._stash[step] = (batch, exc)
+        spans = self._building[wid]
+        if spans and step == spans[0][1] - 1:
+            spans.pop(0)
+        return True
+
+    def __iter__(self) -> Iterator[tuple[int, dict]]:
+        self._dispatch()
+        for step in range(self.start, self.stop):
+            t0 = time.perf_counter()
+            while self._receive(block=False):
+                pass
+            while step not in self._stash:
+                self._receive(block=True)
+            self._waited(time.perf_counter() - t0)
+            batch, exc = self._stash.pop(step)
+            if exc is not None:
+                raise exc
+            if step == self._flight[0][1] - 1:
+                self._flight.pop(0)
+                self._dispatch()
+            yield step, _pinned(batch) if self.pin_memory else batch
+
+    def input_counters(self) -> dict:
+        """The workers' reader counters summed (as of the batches received so far; {} without them)."""
+        return sum_counters(self._counters.values())
+
+    def close(self) -> None:
+        """Stop the worker processes."""
+        if self._closed:
+            return
+        self._closed = True
+        for tasks in self._tasks:
+            tasks.put(None)
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=5)
+        for q in (*self._tasks, self._results):
+            q.cancel_join_thread()
+            q.close()
+        self._stash.clear()
+
+
 def default_loader_workers(*, configured: int, device_type: str, num_cpus: float) -> int:
     """Worker processes of a stage: ``configured`` when ≥ 0; auto (−1): 0 on CPU (the step itself uses the
     cores; a background thread overlaps the batch), on a GPU the actor's CPUs but one, at most the visible ones."""
@@ -362,15 +497,20 @@ def sum_counters(parts) -> dict:
 
 
 def batch_loader(make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int, depth: int = 2,
-                 pin_memory: bool = False, wire: bool = False,
-                 counters: Callable[[], dict] | None = None) -> "Prefetcher | WorkerLoader":
+                 pin_memory: bool = False, wire: bool = False, counters: Callable[[], dict] | None = None,
+                 group: Callable[[int], object] | None = None) -> "Prefetcher | WorkerLoader | SpanLoader":
     """The batches of steps ``start..stop-1``, built ahead: in a thread (``workers`` = 0) or in worker processes;
     with ``wire`` as :func:`to_wire` batches (widen them with :func:`from_wire`); ``pin_memory`` for a CUDA device;
-    ``counters``: the batch builder's reader counters, summed over the workers by ``input_counters()``."""
+    ``counters``: the batch builder's reader counters, summed over the workers by ``input_counters()``; ``group``
+    (the shard a step reads): workers own whole spans of steps of one group (:class:`SpanLoader`), else each
+    worker builds every ``workers``-th step."""
     if wire:
         make_batch = functools.partial(_wired, make_batch)
     if workers <= 0:
         return Prefetcher(make_batch, start, stop, depth=depth, pin_memory=pin_memory, counters=counters)
+    if group is not None:
+        return SpanLoader(make_batch, start, stop, workers=workers, group=group, pin_memory=pin_memory,
+                          counters=counters)
     return WorkerLoader(make_batch, start, stop, workers=workers, depth=depth, pin_memory=pin_memory,
                         counters=counters)
 

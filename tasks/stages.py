@@ -422,14 +422,18 @@ class ShardStream:
         except (pa.ArrowException, OSError) as err:
             raise DataError(f"shard {location} cannot be read as Parquet ({err}); rerun `distillflow label`") from err
 
-    def row(self, k: int) -> dict:
-        """Row ``k`` of the endless stream (sample k of the run)."""
+    def locate(self, k: int) -> tuple[int, int, int]:
+        """(epoch, shard, position inside the shard's epoch order) of sample ``k`` of the endless stream."""
         epoch, pos = divmod(k, self.n)
         order, starts = self._epoch_plan(epoch)
         j = int(np.searchsorted(starts, pos, side="right") - 1)
-        shard = int(order[j])
+        return epoch, int(order[j]), int(pos - starts[j])
+
+    def row(self, k: int) -> dict:
+        """Row ``k`` of the endless stream (sample k of the run)."""
+        epoch, shard, at = self.locate(k)
         within = np.random.default_rng([self.seed, epoch, shard, 32452843]).permutation(self.counts[shard])
-        return self._row(shard, int(within[pos - starts[j]]), epoch=epoch)
+        return self._row(shard, int(within[at]), epoch=epoch)
 
 
 def student_transforms(crop: tuple[int, int], tc: TransformConfig) -> Compose:
@@ -473,6 +477,13 @@ class StudentObjective:
             d = self.transform(d, item_rng(seed=self.seed, step=step, slot=slot))
             items.append({k: d[k] for k in ("img1", "img2", "flow_fw", "flow_bw", "conf_fw", "conf_bw")})
         return collate(items)
+
+    def step_group(self, step: int, *, slots: Sequence[int] | None = None) -> tuple[int, int]:
+        """(epoch, shard) of the first sample of ``step`` (of its first of ``slots``): the loader workers own the
+        steps of one shard (tasks.batching.SpanLoader), so each shard is read by one of them an epoch."""
+        first = slots[0] if slots is not None else 0
+        epoch, shard, _ = self.stream.locate(step * self.cfg.student.batch_size + first)
+        return epoch, shard
 
     def loss(self, model, batch, step):
         s = self.cfg.student

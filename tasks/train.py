@@ -152,7 +152,8 @@ def make_scheduler(optimizer: torch.optim.Optimizer, optim: OptimConfig, *,
 # Objectives
 
 class Objective(Protocol):
-    """What a stage trains on and for."""
+    """What a stage trains on and for. It may also have ``step_group(step, *, slots=None)``, the shard a step's
+    batch reads: loader workers then own whole spans of steps of one shard (tasks.batching.SpanLoader)."""
 
     name: str
     input_norm: str
@@ -345,9 +346,10 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     # is skipped and halves the scale); the scale restarts at its initial value on resume
     scaler = torch.amp.GradScaler(device.type) if stage.precision == "fp16" else None
     all_true = replicas.all_true or bool
-    make_batch = objective.make_batch
+    make_batch, group = objective.make_batch, getattr(objective, "step_group", None)
     if replicas.size > 1:
         make_batch = functools.partial(objective.make_batch, slots=replicas.slots(stage.batch_size))
+        group = group and functools.partial(group, slots=replicas.slots(stage.batch_size))
     bad_in_row = skipped = 0
     last_loss: torch.Tensor | None = None  # kept on the device: read on the host only when logged or saved
     ema: torch.Tensor | None = None if saved_ema is None else torch.tensor(float(saved_ema), device=device)
@@ -364,7 +366,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     wire = workers > 0 or device.type == "cuda"
     try:
         prefetch = batch_loader(make_batch, start, stop, workers=workers, depth=2,
-                                pin_memory=device.type == "cuda", wire=wire)
+                                pin_memory=device.type == "cuda", wire=wire, group=group)
     except BaseException:
         log.close(failed=True)
         raise

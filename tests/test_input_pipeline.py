@@ -63,8 +63,12 @@ def _fails_at_3(step):
     return {"x": torch.full((1,), float(step))}
 
 
-def test_a_worker_error_reaches_the_step_with_its_type_and_text():
-    loader = WorkerLoader(_fails_at_3, 0, 6, workers=2)
+@pytest.mark.parametrize("owned", [False, True])
+def test_a_worker_error_reaches_the_step_with_its_type_and_text(owned):
+    from distillflow.tasks.batching import SpanLoader
+
+    loader = (SpanLoader(_fails_at_3, 0, 6, workers=2, group=lambda step: step // 2) if owned
+              else WorkerLoader(_fails_at_3, 0, 6, workers=2))
     seen = []
     with pytest.raises(DataError, match=r"^shard changed at step 3; rerun `distillflow label`$"):
         for step, batch in loader:
@@ -154,9 +158,13 @@ def test_student_with_kept_rows_resumes_bitwise_and_equals_the_streaming_run(tmp
     rest = train_student(kept, [real_size_shard["path"]], None, tmp_path / "split")
     streamed = train_student(load_config(preset="tiny", overrides=[*base, "student.cache_mb=0"]),
                              [real_size_shard["path"]], None, tmp_path / "streamed")
-    assert not part.finished and rest.resumed_from == 4 and rest.finished
+    # two loader workers that own the shard's spans of steps, stopped and resumed
+    owned = load_config(preset="tiny", overrides=[*base, "student.loader_workers=2"])
+    train_student(owned, [real_size_shard["path"]], None, tmp_path / "owned", stop_after=5)
+    owned_rest = train_student(owned, [real_size_shard["path"]], None, tmp_path / "owned")
+    assert not part.finished and rest.resumed_from == 4 and rest.finished and owned_rest.resumed_from == 4
     a = ckpt.load_model_weights(full.checkpoints[-1])[0]
-    for other in (rest, streamed):
+    for other in (rest, streamed, owned_rest):
         b = ckpt.load_model_weights(other.checkpoints[-1])[0]
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
@@ -165,6 +173,18 @@ def _streaming_student(paths, *, batch: int):
     cfg = load_config(preset="tiny", overrides=["student.crop=[32, 48]", f"student.batch_size={batch}",
                                                 "student.transforms.superpixel_prob=0.0"])
     return StudentObjective(cfg, ShardStream(paths, seed=4, cache_mb=0), seed=4)
+
+
+def _loaded(paths, steps: int, *, workers: int, owned: bool):
+    """The batches of steps 0..steps-1 of a fresh streaming student (batches of 2) built by ``workers`` processes
+    (owning whole shards or taking every workers-th step), and the readers' counters."""
+    fresh = _streaming_student(paths, batch=2)
+    loader = batch_loader(fresh.make_batch, 0, steps, workers=workers, counters=fresh.stream.counters,
+                          group=fresh.step_group if owned else None)
+    try:
+        return [(step, batch) for step, batch in loader], loader.input_counters()
+    finally:
+        loader.close()
 
 
 @pytest.mark.slow
@@ -179,17 +199,59 @@ def test_any_worker_count_gives_todays_batches_and_decodes_each_row_once_an_epoc
     steps = len(objective.stream) // 2
     inline = _batches(objective.make_batch, 0, steps, workers=0)
     for workers in (1, 2, 3):
-        fresh = _streaming_student(paths, batch=2)
-        loader = batch_loader(fresh.make_batch, 0, steps, workers=workers, counters=fresh.stream.counters)
-        try:
-            got = [(step, batch) for step, batch in loader]
-        finally:
-            loader.close()
-        _assert_same(inline, got)
-        counters = loader.input_counters()
-        assert counters["decoded"] == {(0, s): 4 for s in range(3)}, (workers, counters)
-        assert counters["decodes"] == 12 and 3 <= counters["reads"] <= 3 * workers
+        for owned in (False, True):  # every workers-th step / whole shards per worker
+            got, counters = _loaded(paths, steps, workers=workers, owned=owned)
+            _assert_same(inline, got)
+            assert counters["decoded"] == {(0, s): 4 for s in range(3)}, (workers, counters)
+            assert counters["decodes"] == 12 and 3 <= counters["reads"] <= 3 * workers
+            if owned:  # workers that own whole shards read each shard once
+                assert counters["reads"] == 3, (workers, counters)
     assert objective.stream.decoded == {(0, s): 4 for s in range(3)}  # the in-process reader: the same
+
+
+def test_workers_that_own_shards_read_each_once_an_epoch_and_straddling_batches_cost_one_more(tmp_path):
+    """Two epochs of 3 shards of 3 rows in batches of 2 (batches straddle shards and epochs) built by 2 workers
+    that own whole spans of one shard: the batches of the in-process loader, each row decoded once an epoch, and
+    the shard reads one per (epoch, shard) plus one per straddling batch, not one per worker."""
+    from distillflow.tasks.batching import step_spans
+
+    paths = [bm.write_input_shard(tmp_path / f"part-{i}.parquet", size=(36, 52), rows=3, seed=i)["path"]
+             for i in range(3)]
+    objective = _streaming_student(paths, batch=2)
+    steps = 2 * len(objective.stream) // 2
+    spans = list(step_spans(objective.step_group, 0, steps))
+    assert spans[0][0] == 0 and spans[-1][1] == steps and all(a[1] == b[0] for a, b in zip(spans, spans[1:]))
+    assert len({objective.step_group(s) for s in range(steps)}) == len(spans) == 6
+    inline = _batches(objective.make_batch, 0, steps, workers=0)
+    reads = {}
+    for owned in (True, False):
+        got, counters = _loaded(paths, steps, workers=2, owned=owned)
+        _assert_same(inline, got)
+        # every row once in epoch 0; never twice an epoch (a shard still in a reader's window is not decoded again)
+        assert sum(n for (e, _), n in counters["decoded"].items() if e == 0) == 9
+        assert max(counters["decoded"].values()) <= 3
+        reads[owned] = counters["reads"]
+    straddling = sum(objective.step_group(s) != objective.stream.locate(2 * s + 1)[:2] for s in range(steps))
+    assert straddling > 0 and reads[True] <= 6 + straddling and reads[True] < reads[False], reads
+
+
+def test_a_span_worker_that_dies_is_named_with_the_steps_it_was_building():
+    from distillflow.tasks.batching import SpanLoader
+
+    loader = SpanLoader(_exits_at_2, 0, 6, workers=2, group=lambda step: step // 2)
+    with pytest.raises(RuntimeError, match=r"loader worker 1 \(pid \d+\) exited with code 3 while building "
+                                           r"steps 2\.\.3"):
+        for _ in loader:
+            pass
+    loader.close()
+
+
+def _exits_at_2(step):
+    if step == 2:
+        import os
+
+        os._exit(3)
+    return {"x": torch.full((1,), float(step))}
 
 
 def test_replicas_and_workers_decode_only_the_rows_they_use(tmp_path):
