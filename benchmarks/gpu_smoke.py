@@ -9,7 +9,8 @@ Each check is a dict with its figures and ``ok``; a machine without CUDA skips t
 - inference: forward + backward flow of one 384×1280 pair: ms and peak memory;
 - checkpoint: a round trip CUDA → CPU → CUDA with the optimiser state on the parameters' device, and a resume on
   CUDA (same checkpoints, weights equal to a tolerance: CUDA backward kernels with atomics are not deterministic);
-- student_input: the student's input wait at 320×896 (shards of that size, labelled on the device);
+- student_input: the labelling rate of one device (pairs/s of a labelling actor with the paper's 10 members at
+  320×896) and the student's input wait at 320×896 on the shards it labelled;
 - precision: the teacher and student steps with the forward in bf16 against fp32: ms and peak memory;
 - input_rate: the student's loader at the ``paper`` preset's loader workers (KITTI rows → 320×896 crops) against
   the student step measured in ``steps``: it must deliver at least batch ÷ step samples/s.
@@ -47,11 +48,13 @@ class SmokeSizes:
     student_steps: int = 20
     #: the shard rows of input_rate (KITTI's frames)
     rows: tuple[int, int] = (375, 1242)
+    #: the ensemble that labels student_input's shards: teachers × checkpoints each (the paper's 2 × 5)
+    members: tuple[int, int] = (2, 5)
 
 
 #: the sizes the test of this module uses on CPU
 TINY = SmokeSizes(train=(64, 96), infer=(64, 96), batch=1, width=0.25, parity=(64, 64), steps=1, student_steps=2,
-                  rows=(72, 104))
+                  rows=(72, 104), members=(1, 2))
 
 
 def skip_reason() -> str | None:
@@ -304,20 +307,26 @@ def check_checkpoint(sizes: SmokeSizes, *, device: torch.device, workdir: Path) 
 
 
 def check_student_input(settings: BenchSettings, sizes: SmokeSizes, *, device: torch.device, workdir: Path) -> dict:
-    """The student's input wait (Prefetcher wait / run time) at ``sizes.train``, on shards of that size labelled
-    on ``device`` by one member."""
+    """The labelling rate of one device (a labelling actor's pairs/s with ``sizes.members`` members at
+    ``sizes.train``, and its overhead over the members' bare forward passes), and the student's input wait
+    (Prefetcher wait / run time) at ``sizes.train`` on the shards it labelled."""
     from distillflow.benchmarks.labeling import bench_labeling
     from distillflow.benchmarks.student_input import bench_student_input
 
-    at = dataclasses.replace(settings, repeats=1, label_teachers=1, label_members_per_teacher=1,
-                             label_width=sizes.width, label_size=sizes.train, label_pairs=max(4, sizes.batch),
+    at = dataclasses.replace(settings, repeats=1, label_teachers=sizes.members[0],
+                             label_members_per_teacher=sizes.members[1], label_width=sizes.width,
+                             label_size=sizes.train, label_pairs=max(4, sizes.batch),
                              student_steps=sizes.student_steps, student_batch=sizes.batch,
                              student_crop=sizes.train)
-    _, labelled = bench_labeling(at, device=device, workdir=workdir / "labeling")
+    rate, labelled = bench_labeling(at, device=device, workdir=workdir / "labeling")
     cfg = labelled["config"]
     cfg.device = device.type
-    return bench_student_input(at, shards=labelled["shards"], sha256=labelled["sha256"],
-                               init_checkpoint=labelled["members"][0], label_config=cfg, workdir=workdir)
+    out = bench_student_input(at, shards=labelled["shards"], sha256=labelled["sha256"],
+                              init_checkpoint=labelled["members"][0], label_config=cfg, workdir=workdir)
+    out["labeling"] = {"members": rate["members"], "size": rate["size"], "pairs_per_s": rate["pairs_per_s"],
+                       "pure_model_s": rate["pure_model_s"], "label_shard_s": rate["label_shard_s"],
+                       "checkpoint_loads_per_member": rate["checkpoint_loads_per_member"]}
+    return out
 
 
 def check_precision(sizes: SmokeSizes, *, device: torch.device) -> dict:

@@ -257,6 +257,7 @@ def test_gpu_smoke_checks_run_end_to_end_at_tiny_sizes_on_cpu(tmp_path):
     assert report["checkpoint"]["optimizer_state_on"] == {"cpu": ["cpu"]}
     assert report["checkpoint"]["same_checkpoints"] and report["checkpoint"]["resume_weights_rel_diff"] == 0
     assert 0 <= report["student_input"]["wait_fraction"] <= 1
+    assert report["student_input"]["labeling"]["members"] == 2 and report["student_input"]["labeling"]["pairs_per_s"] > 0
     assert gpu_smoke.smoke_ok(report)
     report["parity"]["warp"]["ok"] = False
     assert not gpu_smoke.smoke_ok(report)
