@@ -313,7 +313,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
 
     found = ckpt.latest_valid_checkpoint(fs, warn=warn)
     resumed_from = None
-    saved_ema = None
+    saved_ema = saved_scaler = None
     if found is not None:
         step0, path, state = found
         saved_hash = state.get("extra", {}).get("config_hash")
@@ -324,6 +324,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
         ckpt.apply_checkpoint(state, model=model, optimizer=optimizer, scheduler=scheduler, restore_rng=True)
         start, resumed_from = int(step0), int(step0)
         saved_ema = state.get("extra", {}).get("loss_ema")  # the loss EMA goes on as if never stopped
+        saved_scaler = state.get("extra", {}).get("grad_scaler")
     else:
         if init_state is not None:
             model.load_state_dict(init_state)
@@ -343,8 +344,9 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     dtype = autocast_dtype(stage.precision, device=device, where=f"{objective.name}.precision")
     forward = net if dtype is None else AutocastForward(net, dtype=dtype, device_type=device.type)
     # fp16: the loss scaled before backward, gradients unscaled before clipping (a step whose gradients overflow
-    # is skipped and halves the scale); the scale restarts at its initial value on resume
+    # is skipped and halves the scale); the scale and its growth tracker are checkpointed and resumed
     scaler = torch.amp.GradScaler(device.type) if stage.precision == "fp16" else None
+    restore_scaler(scaler, saved_scaler)
     all_true = replicas.all_true or bool
     make_batch, group = objective.make_batch, getattr(objective, "step_group", None)
     if replicas.size > 1:
@@ -432,7 +434,8 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 log.flush()  # before the checkpoint: a resume from it never lacks the lines up to its step
                 path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer, scheduler=scheduler,
                                             extra=dict(extra, step=done_steps, loss_ema=_host(ema),
-                                                       torch_threads=torch.get_num_threads()), keep=stage.keep)
+                                                       torch_threads=torch.get_num_threads(),
+                                                       grad_scaler=scaler_state(scaler)), keep=stage.keep)
                 checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
                 if done_steps >= total:
                     write_stage_model(fs, model, extra, checkpoint=path, step=done_steps)
@@ -455,6 +458,19 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
     return TrainResult(objective.name, stop, total, stop >= total, resumed_from, checkpoints,
                        _host(ema if ema is not None else last_loss), t_end - t_start, prefetch.wait_s, skipped,
                        loop_s=t_end - (t_first or t_end), data_wait_first_s=prefetch.wait_first_s)
+
+
+def scaler_state(scaler: "torch.amp.GradScaler | None") -> dict | None:
+    """An fp16 loss scaler's state as plain JSON values (scale, growth tracker, factors), None without one."""
+    if scaler is None:
+        return None
+    return {k: (float(v) if isinstance(v, float) else v) for k, v in scaler.state_dict().items()}
+
+
+def restore_scaler(scaler: "torch.amp.GradScaler | None", saved: dict | None) -> None:
+    """Continue an fp16 loss scaler from a checkpoint's :func:`scaler_state` (nothing when either is missing)."""
+    if scaler is not None and saved:
+        scaler.load_state_dict(saved)
 
 
 def write_stage_model(fs, model: torch.nn.Module, extra: dict, *, checkpoint: str, step: int) -> str | None:

@@ -295,3 +295,27 @@ def test_under_autocast_the_warp_grid_and_the_flows_stay_float32():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         flows = model(torch.rand(1, 3, 64, 64, generator=g), torch.rand(1, 3, 64, 64, generator=g))
     assert all(f.dtype == torch.float32 for f in flows)
+
+
+def test_the_fp16_loss_scale_survives_a_checkpoint_as_json():
+    """A loss scaler that backed off after an overflow and grew its tracker continues from the checkpoint's plain
+    JSON state (scale and growth tracker), not from its initial scale."""
+    import json
+
+    from distillflow.tasks.train import restore_scaler, scaler_state
+
+    param = torch.nn.Parameter(torch.ones(3))
+    optimizer = torch.optim.SGD([param], lr=0.1)
+    scaler = torch.amp.GradScaler("cpu", init_scale=1024.0, growth_interval=3)
+    for grad in (float("inf"), 1.0, 1.0):  # one overflow (scale halves, step skipped), then two good steps
+        optimizer.zero_grad()
+        scaler.scale(param.sum() * grad).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    saved = json.loads(json.dumps(scaler_state(scaler)))
+    assert saved["scale"] == 512.0 and saved["_growth_tracker"] == 2
+    fresh = torch.amp.GradScaler("cpu", init_scale=1024.0, growth_interval=3)
+    restore_scaler(fresh, saved)
+    assert fresh.get_scale() == 512.0 and fresh.state_dict() == scaler.state_dict()
+    assert scaler_state(None) is None
+    restore_scaler(None, saved)  # fp32 / bf16 stages have no scaler: nothing to restore
