@@ -259,9 +259,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+#: the tiny preset with one teacher of 10 steps (its last 5 checkpoints the ensemble) and 5 student steps: what a
+#: submitted job runs is the driver's pipeline, tested in full by the tests above
+SMALLER = ["--set", "teacher.count=1", "--set", "teacher.steps=10", "--set", "teacher.ckpt_every=2",
+           "--set", "student.steps=5"]
+
+
 @pytest.mark.slow
 def test_job_submission_runs_the_tiny_preset(tmp_path):
-    """`ray start --head` on 127.0.0.1, then `ray job submit -- distillflow run --preset tiny`."""
+    """`ray start --head` on 127.0.0.1, then `ray job submit -- distillflow run --preset tiny` (fewer steps)."""
     bin_dir = Path(sys.executable).parent
     port, dash = _free_port(), _free_port()
     # Ray 2.60 heads use token authentication; the CLI clients need RAY_AUTH_MODE=token to send the token
@@ -290,7 +296,7 @@ def test_job_submission_runs_the_tiny_preset(tmp_path):
             pytest.fail("the local Ray head did not start its job server within 60 s")
         submit = [str(bin_dir / "ray"), "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
                   str(bin_dir / "distillflow"), "run", "--preset", "tiny", "--run-dir", str(run_dir),
-                  "--no-progress"]
+                  "--no-progress", *SMALLER]
         deadline = time.time() + 90
         while True:  # the head's job agent comes up a little after its HTTP server
             done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=300)
