@@ -353,11 +353,15 @@ def step_spans(group: Callable[[int], object], start: int, stop: int) -> Iterato
 
 
 def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict] | None, wid: int,
-                 tasks, results) -> None:
-    """A span worker's loop: build every step of each span it is given, in order, until it is given None."""
+                 tasks, results, stop) -> None:
+    """A span worker's loop: build every step of each span it is given, in order, until it is given None or
+    ``stop`` is set."""
     _worker_init(wid)
+    results.cancel_join_thread()  # told to stop only once the consumer is done: batches not yet sent may be dropped
     while (span := tasks.get()) is not None:
         for step in range(*span):
+            if stop.is_set():
+                return
             try:
                 batch, exc = make_batch(step), None
             except Exception as err:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
@@ -387,10 +391,10 @@ class SpanLoader:
         self.wait_s = self.wait_first_s = 0.0
         self._counters: dict[int, dict] = {}
         self._spans = step_spans(group, start, stop)
-        self._results = context.Queue()
+        self._results, self._stop = context.Queue(), context.Event()
         self._tasks = [context.Queue() for _ in range(workers)]
         self._procs = [context.Process(target=_span_worker, args=(make_batch, counters, w, self._tasks[w],
-                                                                  self._results), daemon=True)
+                                                                  self._results, self._stop), daemon=True)
                        for w in range(workers)]
         for proc in self._procs:
             proc.start()
@@ -458,10 +462,13 @@ class SpanLoader:
         if self._closed:
             return
         self._closed = True
+        self._stop.set()
         for tasks in self._tasks:
             tasks.put(None)
+        deadline = time.monotonic() + 5.0  # a worker finishes the batch it is building, then stops
         for proc in self._procs:
-            proc.join(timeout=5)
+            proc.join(timeout=max(0.0, deadline - time.monotonic()))
+        for proc in self._procs:
             if proc.is_alive():
                 proc.terminate()
                 proc.join(timeout=5)
