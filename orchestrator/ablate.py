@@ -28,12 +28,13 @@ import ray
 
 from distillflow.orchestrator import actors
 from distillflow.orchestrator.driver import (collect_teachers, launch_teachers, resolve_config, stage_eval, stage_labels,
-                                             stage_student, stage_teachers)
+                                             stage_pretrain, stage_student, stage_teachers)
 from distillflow.orchestrator.progress import ProgressBoard
 from distillflow.orchestrator.resources import check_cluster_resources
 from distillflow.orchestrator.rundir import RunDirectory
 from distillflow.tasks.config import Config
 from distillflow.tasks.preflight import preflight
+from distillflow.tasks.stages import pretrain_on, resolve_real_defaults
 from distillflow.tasks.storage import RunFS
 
 COLUMNS = ("epe_all", "epe_noc", "epe_occ")
@@ -57,10 +58,11 @@ ROWS = {
 }
 
 
-def _row_config(args: argparse.Namespace, overrides: list[str]):
+def _row_config(args: argparse.Namespace, overrides: list[str]) -> tuple[Config, list[str]]:
+    """A row's config with the defaults a run would choose for real frames (crops, pre-training), and their lines."""
     ns = argparse.Namespace(**vars(args))
     ns.overrides = list(args.overrides) + overrides
-    return resolve_config(ns)
+    return resolve_real_defaults(resolve_config(ns))
 
 
 def run_ablation(args: argparse.Namespace) -> dict:
@@ -72,11 +74,13 @@ def run_ablation(args: argparse.Namespace) -> dict:
     """
     root = RunFS.open(RunDirectory.resolve_root(args.run_dir or "runs/ablation"))
     board = ProgressBoard(enabled=not args.no_progress and ProgressBoard.interactive())
-    base_cfg = _row_config(args, [])
+    base_cfg, defaults = _row_config(args, [])
+    for line in defaults:
+        print(f"defaults: {line}", flush=True)
     configs: dict[str, Config] = {}
     for folder, overrides, _, _ in ROWS.values():
         if folder not in configs:
-            configs[folder] = _row_config(args, overrides)
+            configs[folder] = _row_config(args, overrides)[0]
             preflight(configs[folder], "run", run_root=root.join(folder))  # before any folder or Ray exists
     with contextlib.ExitStack() as leases:  # one writer per run directory: the ablation's root and each row's
         for location in (root.location, *(root.join(folder) for folder in configs)):
@@ -95,14 +99,13 @@ def _train_rows(args: argparse.Namespace, root: RunFS, board: ProgressBoard, bas
         runs[folder] = (cfg, RunDirectory.open(root.join(folder), cfg, force=args.force, warn=board.warn))
     try:
         check_cluster_resources(base_cfg, "ablate", log=board.warn)  # a stage no node can hold fails at once
+        _share_pretraining(root, runs, board)
         collect_teachers(board, [(f"{folder}/", launch_teachers(cfg, run, board, label=f"{folder}/"))
                                  for folder, (cfg, run) in runs.items() if folder != "one-teacher"])
         base_t0, own_t0 = root.join("base", "teachers", "t0"), root.join("one-teacher", "teachers", "t0")
         if not root.exists(own_t0):
             # the same teacher t0 as the base run (the teacher hash ignores the teacher count)
-            root.makedirs(own_t0)
-            pafs.copy_files(root.fs_path(base_t0), root.fs_path(own_t0),
-                            source_filesystem=root.filesystem, destination_filesystem=root.filesystem)
+            _copy_folder(root, base_t0, own_t0)
         results: dict[tuple[str, str], list] = {}
         for row, (folder, _, stages, model) in ROWS.items():
             cfg, run = runs[folder]
@@ -125,6 +128,28 @@ def _train_rows(args: argparse.Namespace, root: RunFS, board: ProgressBoard, bas
     root.write_text_atomic("ablation.md", render(report))
     report["written"] = root.join("ablation.md")
     return report
+
+
+def _copy_folder(root: RunFS, source: str, dest: str) -> None:
+    """A copy of the folder ``source`` at ``dest`` (both under ``root``)."""
+    root.makedirs(dest)
+    pafs.copy_files(root.fs_path(source), root.fs_path(dest), source_filesystem=root.filesystem,
+                    destination_filesystem=root.filesystem)
+
+
+def _share_pretraining(root: RunFS, runs: dict[str, tuple], board: ProgressBoard) -> None:
+    """On real frames every row's teachers start from the synthetic pre-training (``teacher.pretrain``): it is
+    trained once, in the base row, and copied to the other rows (its stage hash leaves out the rows' teacher
+    settings: each row's stage check reuses the copy, or retrains a copy that does not match)."""
+    folders = [folder for folder, (cfg, _) in runs.items() if pretrain_on(cfg)]
+    if not folders:
+        return
+    first = "base" if "base" in folders else folders[0]
+    stage_pretrain(*runs[first], board)
+    for folder in folders:
+        if folder != first and not root.exists(root.join(folder, "pretrain")):
+            _copy_folder(root, root.join(first, "pretrain"), root.join(folder, "pretrain"))
+        stage_pretrain(*runs[folder], board)
 
 
 def render(report: dict) -> str:
