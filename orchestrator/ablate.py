@@ -58,11 +58,10 @@ ROWS = {
 }
 
 
-def _row_config(args: argparse.Namespace, overrides: list[str]) -> tuple[Config, list[str]]:
-    """A row's config with the defaults a run would choose for real frames (crops, pre-training), and their lines."""
+def _row_config(args: argparse.Namespace, overrides: list[str]) -> Config:
     ns = argparse.Namespace(**vars(args))
     ns.overrides = list(args.overrides) + overrides
-    return resolve_real_defaults(resolve_config(ns))
+    return resolve_config(ns)
 
 
 def run_ablation(args: argparse.Namespace) -> dict:
@@ -74,14 +73,17 @@ def run_ablation(args: argparse.Namespace) -> dict:
     """
     root = RunFS.open(RunDirectory.resolve_root(args.run_dir or "runs/ablation"))
     board = ProgressBoard(enabled=not args.no_progress and ProgressBoard.interactive())
-    base_cfg, defaults = _row_config(args, [])
-    for line in defaults:
-        print(f"defaults: {line}", flush=True)
+    base_cfg = _row_config(args, [])
     configs: dict[str, Config] = {}
     for folder, overrides, _, _ in ROWS.values():
         if folder not in configs:
-            configs[folder] = _row_config(args, overrides)[0]
+            configs[folder] = _row_config(args, overrides)
             preflight(configs[folder], "run", run_root=root.join(folder))  # before any folder or Ray exists
+    # then what a run chooses for real frames (crops, the pre-training), said once
+    base_cfg, defaults = resolve_real_defaults(base_cfg)
+    configs = {folder: resolve_real_defaults(cfg)[0] for folder, cfg in configs.items()}
+    for line in defaults:
+        print(f"defaults: {line}", flush=True)
     with contextlib.ExitStack() as leases:  # one writer per run directory: the ablation's root and each row's
         for location in (root.location, *(root.join(folder) for folder in configs)):
             leases.enter_context(RunDirectory.lease(location, base_cfg, command="ablate"))
