@@ -34,7 +34,7 @@ from distillflow.orchestrator.resources import check_cluster_resources
 from distillflow.orchestrator.rundir import RunDirectory
 from distillflow.tasks.config import Config
 from distillflow.tasks.preflight import preflight
-from distillflow.tasks.stages import pretrain_on, resolve_real_defaults
+from distillflow.tasks.stages import pretrain_on, real_data, resolve_real_defaults, smallest_frame
 from distillflow.tasks.storage import RunFS
 
 COLUMNS = ("epe_all", "epe_noc", "epe_occ")
@@ -79,9 +79,11 @@ def run_ablation(args: argparse.Namespace) -> dict:
         if folder not in configs:
             configs[folder] = _row_config(args, overrides)
             preflight(configs[folder], "run", run_root=root.join(folder))  # before any folder or Ray exists
-    # then what a run chooses for real frames (crops, the pre-training), said once
-    base_cfg, defaults = resolve_real_defaults(base_cfg)
-    configs = {folder: resolve_real_defaults(cfg)[0] for folder, cfg in configs.items()}
+    # then what a run chooses for real frames (crops, the pre-training), said once; the rows share their frames,
+    # whose headers are read once
+    frame = smallest_frame(base_cfg.train_data) if real_data(base_cfg.train_data) else None
+    base_cfg, defaults = resolve_real_defaults(base_cfg, frame=frame)
+    configs = {folder: resolve_real_defaults(cfg, frame=frame)[0] for folder, cfg in configs.items()}
     for line in defaults:
         print(f"defaults: {line}", flush=True)
     with contextlib.ExitStack() as leases:  # one writer per run directory: the ablation's root and each row's

@@ -191,14 +191,14 @@ def relative_crop(frame: tuple[int, int]) -> tuple[int, int]:
                  for side, low in zip(frame, MIN_CROP))
 
 
-def resolve_real_defaults(cfg: Config) -> tuple[Config, list[str]]:
+def resolve_real_defaults(cfg: Config, *, frame: tuple[int, int] | None = None) -> tuple[Config, list[str]]:
     """The config with the teacher's and the student's ``crop_rule`` applied (crop and batch chosen; idempotent),
-    and the plan lines that say what was chosen and why (none on synthetic data with the auto rules)."""
+    and the plan lines that say what was chosen and why (none on synthetic data with the auto rules). ``frame``:
+    the :func:`smallest_frame` of ``cfg.train_data`` when the caller has it (read from the headers otherwise)."""
     import dataclasses
 
     real = real_data(cfg.train_data)
     lines, chosen = [], {}
-    frame = None
     for name in ("teacher", "student"):
         stage = getattr(cfg, name)
         if stage.crop_rule == "fixed" or (stage.crop_rule == "auto" and not real):

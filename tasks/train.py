@@ -462,9 +462,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
 
 def scaler_state(scaler: "torch.amp.GradScaler | None") -> dict | None:
     """An fp16 loss scaler's state as plain JSON values (scale, growth tracker, factors), None without one."""
-    if scaler is None:
-        return None
-    return {k: (float(v) if isinstance(v, float) else v) for k, v in scaler.state_dict().items()}
+    return None if scaler is None else scaler.state_dict()
 
 
 def restore_scaler(scaler: "torch.amp.GradScaler | None", saved: dict | None) -> None:
