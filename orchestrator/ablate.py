@@ -105,7 +105,8 @@ def _train_rows(args: argparse.Namespace, root: RunFS, board: ProgressBoard, bas
         check_cluster_resources(base_cfg, "ablate", log=board.warn)  # a stage no node can hold fails at once
         _share_pretraining(root, runs, board)
         collect_teachers(board, [(f"{folder}/", launch_teachers(cfg, run, board, label=f"{folder}/"))
-                                 for folder, (cfg, run) in runs.items() if folder != "one-teacher"])
+                                 for folder, (cfg, run) in runs.items() if folder != "one-teacher"],
+                         retries=base_cfg.ray.max_failures)
         base_t0, own_t0 = root.join("base", "teachers", "t0"), root.join("one-teacher", "teachers", "t0")
         if not root.exists(own_t0):
             # the same teacher t0 as the base run (the teacher hash ignores the teacher count)

@@ -287,13 +287,14 @@ class StudentActor(_StageActor):
 
 
 def placement(device: str) -> dict:
-    """{device, gpu_ids, cuda_visible_devices, cuda_initialized} of the calling worker (the placement tests and the
-    GPU smoke check)."""
+    """{device, gpu_ids, cuda_visible_devices, cuda_initialized, node_id} of the calling worker (the placement tests
+    and the GPU smoke check)."""
     import torch
 
     return {"device": device, "gpu_ids": [str(i) for i in ray.get_gpu_ids()],
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
-            "cuda_initialized": bool(torch.cuda.is_initialized())}
+            "cuda_initialized": bool(torch.cuda.is_initialized()),
+            "node_id": ray.get_runtime_context().get_node_id()}
 
 
 @ray.remote(max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)

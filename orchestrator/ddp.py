@@ -38,7 +38,8 @@ from distillflow.tasks.errors import ConfigError
 def teacher_actor(cfg: Config, index: int, out_dir: str, init: str | None):
     """The actor that trains teacher ``index``: a TeacherActor, or a TeacherGroup when ``teacher.workers`` > 1."""
     if cfg.teacher.workers > 1:
-        return TeacherGroup.options(num_cpus=0, **restarts(cfg)).remote(to_dict(cfg), index, out_dir, init)
+        return TeacherGroup.options(num_cpus=0, **beside_driver(), **restarts(cfg)).remote(to_dict(cfg), index,
+                                                                                           out_dir, init)
     return actors.TeacherActor.options(num_cpus=cfg.teacher.num_cpus, num_gpus=cfg.teacher.num_gpus,
                                        **restarts(cfg)).remote(to_dict(cfg), index, out_dir, init)
 
@@ -47,7 +48,7 @@ def student_actor(cfg: Config, *, workers: int, stage=None):
     """The actor that trains the student (``workers`` > 1: a StudentGroup) or fine-tunes it (always one actor), with
     the resources of ``stage`` (default the student's; the fine-tuning stages pass ``cfg.finetune``)."""
     if workers > 1:
-        return StudentGroup.options(num_cpus=0, **restarts(cfg)).remote(to_dict(cfg))
+        return StudentGroup.options(num_cpus=0, **beside_driver(), **restarts(cfg)).remote(to_dict(cfg))
     stage = stage or cfg.student
     return actors.StudentActor.options(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus,
                                        **restarts(cfg)).remote(to_dict(cfg))
@@ -56,6 +57,16 @@ def student_actor(cfg: Config, *, workers: int, stage=None):
 def restarts(cfg: Config) -> dict:
     """A stage actor's restart options: ``ray.max_failures`` restarts, each retrying the running call."""
     return {"max_restarts": cfg.ray.max_failures, "max_task_retries": cfg.ray.max_failures}
+
+
+def beside_driver() -> dict:
+    """A group actor's placement: on the driver's node (soft), where Ray Train also puts the job's controller.
+
+    The group and its controller hold no resources; anywhere else, losing the node of one rank would take the
+    coordinator down with it, and a restarting coordinator answers calls with ``ActorUnavailableError``."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    return {"scheduling_strategy": NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)}
 
 
 def on_workers(workers: int) -> str:
@@ -294,8 +305,7 @@ def _worker_loop(config: dict) -> None:
     torch.set_num_threads(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
     cfg.device = _rank_device(config["backend"], stage=config["stage"])
-    ray.get(group.register.remote(rank, os.getpid(), dict(actors.placement(cfg.device), backend=_backend(),
-                                                          node_id=ray.get_runtime_context().get_node_id())))
+    ray.get(group.register.remote(rank, os.getpid(), dict(actors.placement(cfg.device), backend=_backend())))
     # every rank reports each line of the curves to Ray Train (a barrier: all must call it); rank 0 writes them
     replicas = Replicas(rank=rank, size=size, wrap=_wrap_ddp, all_true=_all_true, report=ray.train.report)
     report = {}

@@ -149,18 +149,63 @@ def _stage_status(out_dir: str, expected_hash: str, *, warn=None) -> str:
     return "resume" if ckpt.list_checkpoints(out_dir) else "new"
 
 
-def _follow(board: ProgressBoard, running: dict, refs: dict) -> dict:
-    """Wait for the actors' ``train`` calls, feeding the progress bars; returns {name: result dict}.
+#: how long a call whose actor is unreachable waits for the restarted actor to answer before the run fails
+RESTART_WAIT_S = 600.0
+
+
+def _answers(actor, *, timeout_s: float) -> bool:
+    """Whether an actor that could not be reached answers again (``pid()``) within ``timeout_s``; False when it is
+    dead for good or still unreachable."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            ray.get(actor.pid.remote(), timeout=10)
+            return True
+        except ray.exceptions.ActorDiedError:
+            return False
+        except (ray.exceptions.ActorUnavailableError, ray.exceptions.GetTimeoutError):
+            time.sleep(1.0)
+    return False
+
+
+class StageCall:
+    """One stage call on an actor (``train`` or ``finetune`` with its arguments), sent at once.
+
+    :func:`_follow` sends it again when the actor could not be reached: every stage call resumes from the newest
+    valid checkpoint of its stage folder, so a second send continues the work instead of repeating it."""
+
+    def __init__(self, actor, method: str, *args):
+        self.actor, self.method, self.args = actor, method, args
+        self.ref = self.send()
+
+    def send(self):
+        """Send the call (again); its new object ref."""
+        self.ref = getattr(self.actor, self.method).remote(*self.args)
+        return self.ref
+
+
+def _follow(board: ProgressBoard, running: dict, calls: dict, *, retries: int = 0) -> dict:
+    """Wait for the actors' stage calls (``{name: StageCall}``), feeding the progress bars; returns {name: result}.
 
     An actor is killed as soon as its call returns, so its CPUs go to actors still waiting for resources (more
     actors than CPUs queue in Ray and start one after another). Each actor has at most one progress probe in flight:
     one that is still being scheduled (or restarting after a crash) is simply not shown yet.
+
+    A call that ends in ``ActorUnavailableError`` (its node was lost and Ray is restarting the actor, or the news of
+    its death has not arrived yet; Ray's own retries can be spent while the actor restarts) is sent again once the
+    actor answers a progress probe, up to ``retries`` times per call (``ray.max_failures``). An actor dead for good,
+    or still unreachable after :data:`RESTART_WAIT_S`, fails the run with Ray's error.
     """
-    results, probes = {}, {}
-    pending = {ref: name for name, ref in refs.items()}
+    results, probes, returning = {}, {}, {}  # returning: {name: (deadline, error)} until the actor answers again
+    pending = {call.ref: name for name, call in calls.items()}
+    resent = dict.fromkeys(calls, 0)
     try:
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+        while pending or returning:
+            if pending:
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            else:
+                done = []
+                time.sleep(0.5)
             for name, actor in running.items():
                 if name not in results and name not in probes:
                     probes[name] = actor.progress.remote()
@@ -172,15 +217,34 @@ def _follow(board: ProgressBoard, running: dict, refs: dict) -> dict:
                 try:
                     p = ray.get(ref)
                     warnings = ray.get(running[name].take_warnings.remote(), timeout=5)
+                except ray.exceptions.ActorDiedError:
+                    if name in returning:
+                        raise
+                    continue  # its stage call reports the death
                 except (ray.exceptions.GetTimeoutError, ray.exceptions.RayActorError):
                     continue  # restarting after a crash: it resumes from its checkpoint
+                if name in returning:
+                    del returning[name]
+                    pending[calls[name].send()] = name
                 for w in warnings:
                     board.warn(f"{name}: {w}")
                 if p:
                     board.update(name, p)
+            for name, (deadline, err) in returning.items():
+                if time.monotonic() > deadline:
+                    raise err
             for ref in done:
                 name = pending.pop(ref)
-                results[name] = ray.get(ref)
+                try:
+                    results[name] = ray.get(ref)
+                except ray.exceptions.ActorUnavailableError as err:
+                    if resent[name] >= retries:
+                        raise
+                    resent[name] += 1
+                    returning[name] = (time.monotonic() + RESTART_WAIT_S, err)
+                    board.warn(f"{name}: its actor could not be reached; the call is sent again when the actor "
+                               f"answers (resend {resent[name]} of {retries}, ray.max_failures)")
+                    continue
                 probes.pop(name, None)
                 actors.kill([running[name]])
                 board.finish(name)
@@ -192,12 +256,12 @@ def _follow(board: ProgressBoard, running: dict, refs: dict) -> dict:
 def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, label: str = "") -> tuple:
     """Start a TeacherActor for every missing or unfinished teacher (finished ones are reused).
 
-    Returns ``(info, running, refs)`` for :func:`collect_teachers`; ``label`` prefixes the names (several run
+    Returns ``(info, running, calls)`` for :func:`collect_teachers`; ``label`` prefixes the names (several run
     directories training at once, as in ``distillflow ablate``).
     """
     init = teacher_start(cfg, run, warn=board.warn)
     expected = teacher_stage_hash(cfg, init=init)
-    info, running, refs = {}, {}, {}
+    info, running, calls = {}, {}, {}
     for i in range(cfg.teacher.count):
         out = run.teacher_dir(i)
         run.retire_if_stale(out, expected)
@@ -207,21 +271,21 @@ def launch_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard, *, lab
             continue
         actor = ddp.teacher_actor(cfg, i, out, init)  # one actor, or a Ray Train job of teacher.workers
         running[f"{label}t{i}"] = actor
-        refs[f"{label}t{i}"] = actor.train.remote()
+        calls[f"{label}t{i}"] = StageCall(actor, "train")
         board.add(f"{label}t{i}", total=cfg.teacher.steps,
                   desc=f"teacher {label}t{i}{ddp.on_workers(cfg.teacher.workers)}")
         info[f"t{i}"] = {"status": "resumed" if status == "resume" else "trained", "workers": cfg.teacher.workers}
-    return info, running, refs
+    return info, running, calls
 
 
-def collect_teachers(board: ProgressBoard, launched: list[tuple[str, tuple]]) -> None:
+def collect_teachers(board: ProgressBoard, launched: list[tuple[str, tuple]], *, retries: int = 0) -> None:
     """Follow the teachers of one or more :func:`launch_teachers` calls to the end, filling in their info."""
-    running, refs, where = {}, {}, {}
-    for label, (info, r, f) in launched:
+    running, calls, where = {}, {}, {}
+    for label, (info, r, c) in launched:
         running.update(r)
-        refs.update(f)
+        calls.update(c)
         where.update({name: (info, name[len(label):]) for name in r})
-    for name, result in _follow(board, running, refs).items():
+    for name, result in _follow(board, running, calls, retries=retries).items():
         info, key = where[name]
         info[key].update(steps=result["step"], wall_s=round(result["wall_s"], 2),
                          resumed_from=result["resumed_from"], last_loss=result["last_loss"],
@@ -231,7 +295,7 @@ def collect_teachers(board: ProgressBoard, launched: list[tuple[str, tuple]]) ->
 def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict:
     """Train the missing or unfinished teachers in parallel; finished ones are reused."""
     launched = launch_teachers(cfg, run, board)
-    collect_teachers(board, [("", launched)])
+    collect_teachers(board, [("", launched)], retries=cfg.ray.max_failures)
     info = launched[0]
     warmup = int(round(cfg.teacher.warmup_fraction * cfg.teacher.steps))
     findings = []
@@ -256,7 +320,8 @@ def stage_pretrain(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
         actor = ddp.teacher_actor(pre, 0, out, None)
         board.add("pretrain", total=pre.teacher.steps,
                   desc="synthetic pre-training" + ddp.on_workers(pre.teacher.workers))
-        result = _follow(board, {"pretrain": actor}, {"pretrain": actor.train.remote()})["pretrain"]
+        result = _follow(board, {"pretrain": actor}, {"pretrain": StageCall(actor, "train")},
+                         retries=cfg.ray.max_failures)["pretrain"]
         info = {"status": "resumed" if status == "resume" else "trained", "steps": result["step"],
                 "wall_s": round(result["wall_s"], 2), "last_loss": result["last_loss"]}
     lines = read_metrics(RunFS.open(out))
@@ -375,8 +440,10 @@ def _label_shards(cfg: Config, run: RunDirectory, board: ProgressBoard, *, membe
     """Label the shards ``todo`` on long-lived labelling actors (as many as ``labels.max_in_flight``, the shards and
     the cluster allow), feeding each idle actor the next shard; returns {actor: {member: loads}}.
 
-    An actor that dies is restarted by Ray, which retries its shard there; one that cannot be restarted any more
-    hands its shard back to the queue for the others (the run fails only when none is left)."""
+    An actor that dies is restarted by Ray, which retries its shard there; one that could not be reached (its node
+    lost while Ray's retries ran out) labels the shard again once it answers, up to ``ray.max_failures`` times; one
+    that cannot be restarted any more hands its shard back to the queue for the others (the run fails only when none
+    is left)."""
     from distillflow.orchestrator.resources import cluster_room
     from distillflow.tasks.shards import FORMAT_VERSION
 
@@ -386,7 +453,7 @@ def _label_shards(cfg: Config, run: RunDirectory, board: ProgressBoard, *, membe
     pool = actors.label_actors(to_dict(cfg), members, count=count, num_cpus=cfg.labels.num_cpus,
                                num_gpus=cfg.labels.num_gpus)
     queue, busy, loads = list(todo), {}, {}
-    idle = list(range(count))
+    idle, strikes = list(range(count)), [0] * count
     try:
         while queue or busy:
             while queue and idle:
@@ -397,10 +464,16 @@ def _label_shards(cfg: Config, run: RunDirectory, board: ProgressBoard, *, membe
                 a, k = busy.pop(ref)
                 try:
                     result = ray.get(ref)
-                except ray.exceptions.RayActorError:
+                except ray.exceptions.RayActorError as err:
+                    queue.insert(0, k)
+                    if isinstance(err, ray.exceptions.ActorUnavailableError) and strikes[a] < cfg.ray.max_failures \
+                            and _answers(pool[a], timeout_s=RESTART_WAIT_S):
+                        strikes[a] += 1  # restarted (its node was lost): it labels the shard again
+                        idle.append(a)
+                        continue
                     if not idle and not busy:
                         raise
-                    queue.insert(0, k)  # this actor is gone for good: another labels the shard
+                    # this actor is gone for good: another labels the shard
                     board.warn(f"{desc}: a labelling actor died for good; shard {shards[k]['name']} goes to another")
                     continue
                 loads[a] = result.get("loads", {})
@@ -429,7 +502,8 @@ def _train_in_actor(cfg: Config, board: ProgressBoard, name: str, total: int, me
     actor = ddp.student_actor(cfg, workers=workers, stage=cfg.student if method == "train" else cfg.finetune)
     board.add(name, total=total, desc=name + ddp.on_workers(workers))
     try:
-        return _follow(board, {name: actor}, {name: getattr(actor, method).remote(*call_args)})[name]
+        return _follow(board, {name: actor}, {name: StageCall(actor, method, *call_args)},
+                       retries=cfg.ray.max_failures)[name]
     finally:
         actors.kill([actor])
 

@@ -82,11 +82,13 @@ def _remove_mid_stage(cluster, cfg, root: Path) -> dict:
     wait_for(lambda: (ray.get(group.progress.remote(), timeout=30) or {}).get("step", 0) >= 2, timeout=180,
              what="teacher step 2")
     victim = placed[1]["node_id"]
+    coordinator = ray.get(group.placement.remote())["node_id"]
     node = next(n for n in cluster.worker_nodes if n.node_id == victim)
     cluster.remove_node(node, allow_graceful=False)
     removed_at = time.monotonic()
-    driver.collect_teachers(board, [("", launched)])
+    driver.collect_teachers(board, [("", launched)], retries=cfg.ray.max_failures)
     return {"removed_node": victim, "placed_before": placed, "info": launched[0]["t0"],
+            "coordinator_node": coordinator, "head_node": ray.get_runtime_context().get_node_id(),
             "recovered_s": time.monotonic() - removed_at}
 
 
@@ -130,8 +132,8 @@ def simulate(out: Path) -> dict:
         results: dict = {}
         follow = driver._follow
 
-        def spy(board, running, refs):
-            got = follow(board, running, refs)
+        def spy(board, running, calls, **kw):
+            got = follow(board, running, calls, **kw)
             results.update(got)
             return got
 
@@ -225,6 +227,9 @@ def test_a_node_removed_mid_stage_is_survived_and_the_teacher_ends_bitwise(sim):
     from distillflow.tasks import checkpoint as ckpt
 
     removal = sim["removal"]
+    # the group actor (and Ray Train's controller with it) lives beside the driver, on the head: never on the node
+    # of a rank that can be lost
+    assert removal["coordinator_node"] == removal["head_node"] != removal["removed_node"], removal
     assert removal["info"]["steps"] == 8 and removal["info"]["resumed_from"] is not None
     mine = ckpt.list_checkpoints(sim["root"] / "removed" / "teachers" / "t0")
     theirs = ckpt.list_checkpoints(sim["root"] / "run" / "teachers" / "t0")

@@ -773,3 +773,43 @@ def test_non_finite_member_predictions_are_left_out_or_marked_unconfident(tmp_pa
     assert rows[0]["conf_fw"][a].max() == 0
     write_shard(str(tmp_path / "p.parquet"), rows, metadata={
         "ensemble_fingerprint": "f" * 64, "config_hash": "c" * 16, "alpha1": 0.01, "alpha2": 0.5, "members": ["m"]})
+
+
+def _crashing_stage_actor(ray, marker: Path):
+    """A stage actor whose ``train`` kills its own process on the first call (the marker file is not there yet) and
+    returns on the next: with no task retries of Ray's own, the caller sees ``ActorUnavailableError`` while Ray
+    restarts it, as when a node is lost while Ray's retries run out."""
+
+    @ray.remote(num_cpus=0, max_restarts=1, max_task_retries=0)
+    class Crashing:
+        def train(self) -> dict:
+            if not marker.exists():
+                marker.write_text("crashed once")
+                os._exit(1)
+            return {"step": 4, "pid": os.getpid()}
+
+        def progress(self):
+            return None
+
+        def take_warnings(self) -> list:
+            return []
+
+        def pid(self) -> int:
+            return os.getpid()
+
+    return Crashing.remote()
+
+
+def test_a_stage_call_whose_actor_was_unreachable_is_sent_again_within_max_failures(ray_session, tmp_path, capsys):
+    actor = _crashing_stage_actor(ray_session, tmp_path / "marker")
+    first = ray_session.get(actor.pid.remote())
+    got = driver._follow(ProgressBoard(enabled=False), {"t0": actor}, {"t0": driver.StageCall(actor, "train")},
+                         retries=1)
+    assert got["t0"]["step"] == 4 and got["t0"]["pid"] != first  # answered by the restarted process
+    assert "sent again" in capsys.readouterr().err
+
+    (tmp_path / "marker").unlink()
+    actor = _crashing_stage_actor(ray_session, tmp_path / "marker")
+    with pytest.raises(ray_session.exceptions.RayActorError):  # ray.max_failures = 0: the first failure stops it
+        driver._follow(ProgressBoard(enabled=False), {"t0": actor}, {"t0": driver.StageCall(actor, "train")},
+                       retries=0)
