@@ -60,13 +60,16 @@ def restarts(cfg: Config) -> dict:
 
 
 def beside_driver() -> dict:
-    """A group actor's placement: on the driver's node (soft), where Ray Train also puts the job's controller.
+    """A group actor's placement: on the driver's node, where Ray Train also puts the job's controller.
 
     The group and its controller hold no resources; anywhere else, losing the node of one rank would take the
-    coordinator down with it, and a restarting coordinator answers calls with ``ActorUnavailableError``."""
+    coordinator down with it, and a restarting coordinator answers calls with ``ActorUnavailableError``. The
+    affinity is strict: a soft one lets Ray place the second group of a stage on another node while the driver's
+    node starts the first one's worker process."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    return {"scheduling_strategy": NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)}
+    return {"scheduling_strategy": NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(),
+                                                                  soft=False)}
 
 
 def on_workers(workers: int) -> str:

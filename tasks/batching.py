@@ -353,12 +353,13 @@ def step_spans(group: Callable[[int], object], start: int, stop: int) -> Iterato
 
 
 def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict] | None, wid: int,
-                 tasks, results, stop) -> None:
-    """A span worker's loop: build every step of each span it is given, in order, until it is given None or
-    ``stop`` is set."""
+                 tasks, results, stop, taken) -> None:
+    """A span worker's loop: take the next span from the shared queue (``taken[2 wid : 2 wid + 2]`` records it at
+    once, in shared memory), build its steps in order, until it is given None or ``stop`` is set."""
     _worker_init(wid)
     results.cancel_join_thread()  # told to stop only once the consumer is done: batches not yet sent may be dropped
     while (span := tasks.get()) is not None:
+        taken[2 * wid], taken[2 * wid + 1] = span
         for step in range(*span):
             if stop.is_set():
                 return
@@ -366,17 +367,19 @@ def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict]
                 batch, exc = make_batch(step), None
             except Exception as err:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
                 batch, exc = None, err
-            results.put((wid, step, batch, exc, counters() if counters else None))
+            results.put((step, batch, exc, counters() if counters else None, wid))
 
 
 class SpanLoader:
-    """Builds the batches of steps ``start..stop-1`` in ``workers`` processes that each own whole spans of steps
+    """Builds the batches of steps ``start..stop-1`` in ``workers`` processes that each build whole spans of steps
     (:func:`step_spans` of ``group``: the steps that read one shard), delivered in step order.
 
-    A span goes to the worker with the fewest spans still to build, so each shard is read by one worker an epoch (a
-    batch that straddles two shards reads the second one too), not by every worker. At most ``workers + 1`` spans
-    are in flight (handed out and not yet all delivered): the batches built ahead of the consumer are bounded by
-    ``(workers + 1) × `` the longest span. ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s.
+    The spans wait in one queue and a worker takes the next when it has built its last (the first free worker
+    gets it, so a slow span never holds up the others), so each shard is read by one worker an epoch (a batch that
+    straddles two shards reads the second one too), not by every worker. At most ``workers + 1`` spans are in
+    flight (queued or being built, and not yet all delivered): the batches built ahead of the consumer are bounded
+    by ``(workers + 1) × `` the longest span. Which worker builds a span changes nothing in its batches (a step's
+    batch depends on the step alone). ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s.
     """
 
     _waited = Prefetcher._waited
@@ -391,49 +394,45 @@ class SpanLoader:
         self.wait_s = self.wait_first_s = 0.0
         self._counters: dict[int, dict] = {}
         self._spans = step_spans(group, start, stop)
-        self._results, self._stop = context.Queue(), context.Event()
-        self._tasks = [context.Queue() for _ in range(workers)]
-        self._procs = [context.Process(target=_span_worker, args=(make_batch, counters, w, self._tasks[w],
-                                                                  self._results, self._stop), daemon=True)
+        self._results, self._stop, self._tasks = context.Queue(), context.Event(), context.Queue()
+        self._taken = context.Array("q", [-1] * (2 * workers), lock=False)  # each worker's span: first, end
+        self._procs = [context.Process(target=_span_worker, args=(make_batch, counters, w, self._tasks,
+                                                                  self._results, self._stop, self._taken),
+                                       daemon=True)
                        for w in range(workers)]
         for proc in self._procs:
             proc.start()
-        self._building: list[list[tuple[int, int]]] = [[] for _ in range(workers)]  # each worker's spans to build
         self._flight: list[tuple[int, int]] = []  # spans handed out and not all delivered, in step order
         self._stash: dict[int, tuple] = {}  # built batches not yet delivered, by step
         self._closed = False
 
     def _dispatch(self) -> None:
-        """Hand out spans while fewer than workers + 1 are in flight."""
+        """Queue spans while fewer than workers + 1 are in flight."""
         while len(self._flight) < len(self._procs) + 1:
             span = next(self._spans, None)
             if span is None:
                 return
-            w = min(range(len(self._procs)), key=lambda i: len(self._building[i]))
-            self._building[w].append(span)
             self._flight.append(span)
-            self._tasks[w].put(span)
+            self._tasks.put(span)
 
     def _receive(self, *, block: bool) -> bool:
         """Take one built batch into the stash (waiting for it when ``block``); False when none was there."""
         while True:
             try:
-                wid, step, batch, exc, counters = self._results.get(timeout=1.0 if block else 0.0)
+                step, batch, exc, counters, wid = self._results.get(timeout=1.0 if block else 0.0)
                 break
             except queue.Empty:
                 if not block:
                     return False
                 for w, proc in enumerate(self._procs):
-                    if self._building[w] and not proc.is_alive():
-                        first, end = self._building[w][0]
+                    if not proc.is_alive():  # a worker stops only when closed
+                        first, end = self._taken[2 * w], self._taken[2 * w + 1]
+                        doing = f"while building steps {first}..{end - 1}" if first >= 0 else "before its first span"
                         raise RuntimeError(f"loader worker {w} (pid {proc.pid}) exited with code {proc.exitcode} "
-                                           f"while building steps {first}..{end - 1}; see its output above")
+                                           f"{doing}; see its output above")
         if counters is not None:
             self._counters[wid] = counters
         self._stash[step] = (batch, exc)
-        spans = self._building[wid]
-        if spans and step == spans[0][1] - 1:
-            spans.pop(0)
         return True
 
     def __iter__(self) -> Iterator[tuple[int, dict]]:
@@ -463,8 +462,8 @@ class SpanLoader:
             return
         self._closed = True
         self._stop.set()
-        for tasks in self._tasks:
-            tasks.put(None)
+        for _ in self._procs:
+            self._tasks.put(None)
         deadline = time.monotonic() + 5.0  # a worker finishes the batch it is building, then stops
         for proc in self._procs:
             proc.join(timeout=max(0.0, deadline - time.monotonic()))
@@ -472,7 +471,7 @@ class SpanLoader:
             if proc.is_alive():
                 proc.terminate()
                 proc.join(timeout=5)
-        for q in (*self._tasks, self._results):
+        for q in (self._tasks, self._results):
             q.cancel_join_thread()
             q.close()
         self._stash.clear()

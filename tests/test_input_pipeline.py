@@ -239,7 +239,7 @@ def test_a_span_worker_that_dies_is_named_with_the_steps_it_was_building():
     from distillflow.tasks.batching import SpanLoader
 
     loader = SpanLoader(_exits_at_2, 0, 6, workers=2, group=lambda step: step // 2)
-    with pytest.raises(RuntimeError, match=r"loader worker 1 \(pid \d+\) exited with code 3 while building "
+    with pytest.raises(RuntimeError, match=r"loader worker [01] \(pid \d+\) exited with code 3 while building "
                                            r"steps 2\.\.3"):
         for _ in loader:
             pass
