@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import ray
-import torch
 
 from distillflow.orchestrator.members import ensemble_members
 from distillflow.orchestrator.progress import ProgressBoard
@@ -37,15 +36,6 @@ def _models(cfg: Config, run: RunDirectory) -> dict[str, list[str]]:
         if found is not None:
             out[name] = [str(found[1])]
     return out
-
-
-def _predictor(name: str, paths: list[str], cfg: Config, device: torch.device):
-    from distillflow.tasks.infer import load_model
-    from distillflow.tasks.pseudo_label import EnsemblePredictor
-
-    if name == "ensemble":
-        return EnsemblePredictor(paths, device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
-    return load_model(paths[0], device=str(device), alpha1=cfg.alpha1, alpha2=cfg.alpha2)
 
 
 def member_summary(results: list[dict]) -> dict:
@@ -125,23 +115,24 @@ def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: lis
     from distillflow.orchestrator.actors import _set_threads, assigned_device
     from distillflow.tasks.config import from_dict
     from distillflow.tasks.datasets import open_dataset
-    from distillflow.tasks.evaluate import evaluate
+    from distillflow.tasks.evaluate import evaluate_many
+    from distillflow.tasks.pseudo_label import SharedForwards
     from distillflow.tasks.train import choose_device
 
     _set_threads()
     cfg = from_dict(cfg_dict)
     device = choose_device(assigned_device(cfg.device))
     dataset = open_dataset(spec)
-    predictors = {name: _predictor(name, paths, cfg, device) for name, paths in models.items()}
-    results, warnings = {}, []
-    for key, name, paths in todo:
-        predictor = predictors[name] if name in models else _predictor(name, paths, cfg, device)
+    forwards = SharedForwards(device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+    predictors = {name: forwards.predictor(paths, ensemble=name == "ensemble") for name, paths in models.items()}
+    figure = figure_png(dataset[0], predictors)  # first: its network runs on sample 0 are the evaluation's too
+    warnings: list[str] = []
+    results = evaluate_many(
+        dataset, {key: forwards.predictor(paths, ensemble=name == "ensemble") for key, name, paths in todo},
+        methods={key: name for key, name, _ in todo},
         # the models' evaluations say what their means leave out (each member's alone would repeat it)
-        warn = (lambda m, name=name: warnings.append(f"{name}: {m}")) if name in models else None
-        t0 = time.perf_counter()
-        results[key] = evaluate(dataset, predictor, method=name, warn=warn)
-        results[key]["wall_s"] = round(time.perf_counter() - t0, 2)
-    return {"results": results, "figure": figure_png(dataset[0], predictors), "warnings": warnings}
+        warns={key: (lambda m, name=name: warnings.append(f"{name}: {m}")) for key, name, _ in todo if name in models})
+    return {"results": results, "figure": figure, "warnings": warnings}
 
 
 #: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)

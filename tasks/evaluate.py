@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -151,6 +152,79 @@ def coverage_warning(name: str, rows: list[dict], mean_over: dict, left_out: dic
             ". The 'over' row of the table says how many sequences each mean covers")
 
 
+class _Tally:
+    """One method's per-sequence rows as the samples come, and what its means will leave out."""
+
+    def __init__(self):
+        self.rows, self.has_occ, self.predicted_occ = [], [], []
+        self.counts: dict[str, list[tuple[int, int]]] = {}
+        self.nonfinite: dict[str, int] = {}
+        self.wall_s = 0.0
+
+    def add(self, sample: FlowSample, prediction: Any) -> None:
+        flow, occ = _split_prediction(prediction, sample)
+        self.rows.append(sequence_metrics(sample, flow, occ))
+        bad = nonfinite_gt_pixels(sample)
+        if bad and self.rows[-1].get("epe_all") is not None:  # a wholly invalid sequence is counted as a sequence
+            self.nonfinite[str(sample.sample_id)] = bad
+        self.has_occ.append(sample.occ is not None)
+        self.predicted_occ.append(occ is not None)
+        pooled = outlier_counts(sample, flow)
+        if pooled is not None:
+            self.counts.setdefault(pooled[0], []).append(pooled[1])
+
+    def result(self, dataset: FlowDataset, name: str, method: str, warn: Callable[[str], None] | None) -> dict:
+        rows = self.rows
+        if not rows:
+            raise DataError(f"dataset {name!r} is empty: nothing to evaluate")
+        if any("d1_all" in r for r in rows):
+            for r in rows:
+                r.setdefault("d1_all", None)
+        mean = mean_metrics(rows)
+        # Fl / D1 of the dataset pool every valid pixel of every image (KITTI devkit); the rows keep each image's own
+        for key, per_image in self.counts.items():
+            mean[key] = pooled_percent(per_image)
+        mean_over, left_out = coverage(rows, self.has_occ, self.predicted_occ)
+        message = coverage_warning(name, rows, mean_over, left_out, list(getattr(dataset, "missing_gt", [])),
+                                   self.nonfinite)
+        if message and warn is not None:
+            warn(message)
+        return {"dataset": name, "method": method, "sequences": rows, "mean": mean, "mean_over": mean_over,
+                "left_out": left_out, "left_out_pixels": self.nonfinite}
+
+
+def evaluate_many(
+    dataset: FlowDataset,
+    predicts: Mapping[Any, Callable[[FlowSample], Any]],
+    *,
+    methods: Mapping[Any, str],
+    warns: Mapping[Any, Callable[[str], None] | None] | None = None,
+    progress: bool = False,
+) -> dict[Any, dict[str, Any]]:
+    """:func:`evaluate` of several predictors in one pass over the dataset: each sample is read once and given to
+    every ``predicts[key]`` in turn (so predictors that share work, e.g. an ensemble and its members, can share it
+    sample by sample); {key: the result :func:`evaluate` gives, with ``wall_s``, the seconds of its own calls}."""
+    name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
+    indices = range(len(dataset))
+    if progress:
+        from tqdm import tqdm
+
+        indices = tqdm(indices, desc=f"eval {', '.join(methods[k] for k in predicts)}", unit="pair")
+    tallies = {key: _Tally() for key in predicts}
+    for i in indices:
+        sample = dataset[i]
+        for key, predict in predicts.items():
+            t0 = time.perf_counter()
+            tallies[key].add(sample, predict(sample))
+            tallies[key].wall_s += time.perf_counter() - t0
+    warns = warns or {}
+    out = {}
+    for key, tally in tallies.items():
+        out[key] = tally.result(dataset, name, methods[key], warns.get(key))
+        out[key]["wall_s"] = round(tally.wall_s, 2)
+    return out
+
+
 def evaluate(
     dataset: FlowDataset,
     predict: Callable[[FlowSample], Any],
@@ -163,42 +237,10 @@ def evaluate(
     how many sequences each mean covers (``mean_over``), why the others were left out (``left_out``) and how many
     pixels of the evaluated ones have NaN/Inf ground truth (``left_out_pixels``, {sequence: pixels}), which
     ``warn`` reports once."""
-    name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
-    indices = range(len(dataset))
-    if progress:
-        from tqdm import tqdm
-
-        indices = tqdm(indices, desc=f"eval {method}", unit="pair")
-    rows, has_occ, predicted_occ = [], [], []
-    counts: dict[str, list[tuple[int, int]]] = {}
-    nonfinite: dict[str, int] = {}
-    for i in indices:
-        sample = dataset[i]
-        flow, occ = _split_prediction(predict(sample), sample)
-        rows.append(sequence_metrics(sample, flow, occ))
-        bad = nonfinite_gt_pixels(sample)
-        if bad and rows[-1].get("epe_all") is not None:  # a wholly invalid sequence is counted as a sequence
-            nonfinite[str(sample.sample_id)] = bad
-        has_occ.append(sample.occ is not None)
-        predicted_occ.append(occ is not None)
-        pooled = outlier_counts(sample, flow)
-        if pooled is not None:
-            counts.setdefault(pooled[0], []).append(pooled[1])
-    if not rows:
-        raise DataError(f"dataset {name!r} is empty: nothing to evaluate")
-    if any("d1_all" in r for r in rows):
-        for r in rows:
-            r.setdefault("d1_all", None)
-    mean = mean_metrics(rows)
-    # Fl / D1 of the dataset pool every valid pixel of every image (KITTI devkit); the rows keep each image's own
-    for key, per_image in counts.items():
-        mean[key] = pooled_percent(per_image)
-    mean_over, left_out = coverage(rows, has_occ, predicted_occ)
-    message = coverage_warning(name, rows, mean_over, left_out, list(getattr(dataset, "missing_gt", [])), nonfinite)
-    if message and warn is not None:
-        warn(message)
-    return {"dataset": name, "method": method, "sequences": rows, "mean": mean, "mean_over": mean_over,
-            "left_out": left_out, "left_out_pixels": nonfinite}
+    result = evaluate_many(dataset, {method: predict}, methods={method: method}, warns={method: warn},
+                           progress=progress)[method]
+    result.pop("wall_s")
+    return result
 
 
 def evaluate_method(spec: str, method: str, *, progress: bool = False) -> dict[str, Any]:

@@ -8,7 +8,7 @@ The spread is the root-mean-square endpoint distance of the members around that 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -93,10 +93,16 @@ def ensemble_predict(members: Sequence[tuple[torch.nn.Module, dict]], img1: torc
         fw, bw = predict_pair(model, img1, img2, input_norm=extra.get("input_norm", "unit"), both=True)
         fws.append(fw[0].float())
         bws.append(bw[0].float())
+    return combine_members(fws, bws, alpha1=alpha1, alpha2=alpha2)
+
+
+def combine_members(fws: Sequence[torch.Tensor], bws: Sequence[torch.Tensor], *, alpha1: float = 0.01,
+                    alpha2: float = 0.5) -> dict[str, torch.Tensor]:
+    """The ensemble of the members' full-resolution fw / bw flows (each B×2×H×W): see :func:`ensemble_predict`."""
     out: dict[str, torch.Tensor] = {}
     finite = {}
     for key, preds in (("fw", fws), ("bw", bws)):
-        stack = torch.stack(preds)                                   # M×B×2×H×W
+        stack = torch.stack(list(preds))                             # M×B×2×H×W
         ok = torch.isfinite(stack).all(dim=2, keepdim=True)          # M×B×1×H×W
         count = ok.sum(dim=0)                                        # B×1×H×W
         clean = torch.where(ok, stack, torch.zeros_like(stack))
@@ -156,3 +162,59 @@ class EnsemblePredictor:
                                 alpha1=self.alpha1, alpha2=self.alpha2)
         return {"flow": pred["flow_fw"][0].permute(1, 2, 0).cpu().numpy(),
                 "occ": pred["conf_fw"][0].cpu().numpy() < 0.5}
+
+
+class SharedForwards:
+    """The evaluated models of a run (teacher 0, the ensemble, each member alone, the student) over one network run
+    per (checkpoint, sample): teacher 0 is one of the members, and the ensemble is the average of the members'
+    flows, so evaluating them apart would run each member twice. Each checkpoint is loaded once; the flows of the
+    sample being evaluated are kept (one sample's: :func:`tasks.evaluate.evaluate_many` gives every model a sample
+    in turn)."""
+
+    def __init__(self, *, device: torch.device, alpha1: float = 0.01, alpha2: float = 0.5):
+        self.device, self.alpha1, self.alpha2 = device, alpha1, alpha2
+        self._models: dict[str, object] = {}
+        self._sample: tuple | None = None
+        self._flows: dict[str, tuple] = {}
+
+    def model(self, path: str):
+        """The FlowModel of checkpoint ``path`` (loaded and its sha256 checked on first use)."""
+        from distillflow.tasks.infer import load_model
+
+        if path not in self._models:
+            self._models[path] = load_model(path, device=str(self.device), alpha1=self.alpha1, alpha2=self.alpha2)
+        return self._models[path]
+
+    def flows(self, path: str, sample: FlowSample) -> tuple[torch.Tensor, ...]:
+        """:meth:`FlowModel.flows` of checkpoint ``path`` on ``sample`` (fw, bw, occ_fw, occ_bw), run once."""
+        from distillflow.tasks.infer import as_frames
+
+        key = (sample.sample_id, sample.height, sample.width)
+        if key != self._sample:
+            self._sample, self._flows = key, {}
+        if path not in self._flows:
+            self._flows[path] = self.model(path).flows(as_frames(sample.img1, "img1")[0],
+                                                       as_frames(sample.img2, "img2")[0])
+        return self._flows[path]
+
+    def predictor(self, paths: Sequence[str], *, ensemble: bool = False) -> Callable[[FlowSample], dict]:
+        """What the evaluation calls for the model of ``paths``: one checkpoint alone ({"flow", "flow_bw", "occ",
+        "occ_bw"}, as FlowModel.predict_both), or with ``ensemble`` the ensemble of them ({"flow", "occ"}, as
+        EnsemblePredictor)."""
+        paths = [str(p) for p in paths]
+        as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
+
+        def one(sample: FlowSample) -> dict[str, np.ndarray]:
+            fw, bw, occ_fw, occ_bw = self.flows(paths[0], sample)
+            return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
+                    "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
+
+        def averaged(sample: FlowSample) -> dict[str, np.ndarray]:
+            runs = [self.flows(p, sample) for p in paths]
+            pred = combine_members([r[0] for r in runs], [r[1] for r in runs], alpha1=self.alpha1, alpha2=self.alpha2)
+            return {"flow": pred["flow_fw"][0].permute(1, 2, 0).cpu().numpy(),
+                    "occ": pred["conf_fw"][0].cpu().numpy() < 0.5}
+
+        if not ensemble and len(paths) != 1:
+            raise ValueError(f"a model alone is one checkpoint, got {len(paths)}: {paths}")
+        return averaged if ensemble else one

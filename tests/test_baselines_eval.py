@@ -204,3 +204,37 @@ def test_teachers_row_is_mean_and_std_over_the_members():
     assert row["mean"]["epe_occ"] == pytest.approx(5.0) and row["std"]["epe_occ"] == pytest.approx(1.0)
     cells = _rows({"results": [{"dataset": "d", "model": "teachers", **row}]})[0]
     assert cells[1] == "teachers (3 members)" and cells[2] == "2.000 ± 0.816"
+
+
+def test_an_ensemble_and_its_members_share_their_network_runs_and_equal_separate_evaluations(tmp_path, monkeypatch):
+    """evaluate_many over SharedForwards (what the eval stage runs): teacher 0, the ensemble of 3 members, each
+    member alone and a student give the results that evaluating each model on its own gives, bitwise, with one
+    network run per (checkpoint, sample): 4 × 3 instead of 3 + 9 + 9 + 3."""
+    import torch
+
+    from distillflow.tasks.evaluate import evaluate_many
+    from distillflow.tasks.infer import FlowModel, load_model
+    from distillflow.tasks.pseudo_label import EnsemblePredictor, SharedForwards
+    from tests.test_api import _checkpoint
+
+    members = [_checkpoint(tmp_path / f"t{i}", seed=i) for i in range(3)]
+    student = _checkpoint(tmp_path / "student", seed=7)
+    dataset = open_dataset("synthetic?split=test&n=3&size=64x96")
+    models = {"teacher0": [members[0]], "ensemble": members, "student": [student],
+              **{f"member{i}": [p] for i, p in enumerate(members)}}
+    alone = {name: evaluate(dataset, EnsemblePredictor(paths, device=torch.device("cpu")) if name == "ensemble"
+                            else load_model(paths[0], device="cpu"), method=name)
+             for name, paths in models.items()}
+
+    runs = []
+    flows = FlowModel.flows
+    monkeypatch.setattr(FlowModel, "flows", lambda self, a, b: runs.append(1) or flows(self, a, b))
+    forwards = SharedForwards(device=torch.device("cpu"))
+    shared = evaluate_many(dataset, {name: forwards.predictor(paths, ensemble=name == "ensemble")
+                                     for name, paths in models.items()}, methods={name: name for name in models})
+    assert len(runs) == 4 * len(dataset)
+    for name in models:
+        assert shared[name].pop("wall_s") >= 0
+        assert shared[name] == alone[name], name
+    with pytest.raises(ValueError, match="one checkpoint, got 3"):
+        forwards.predictor(members)
