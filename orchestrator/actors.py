@@ -6,6 +6,7 @@ Everything here only forwards to ``tasks/``; paths (never tensors or state dicts
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import sys
@@ -199,6 +200,19 @@ def _set_threads() -> int:
     return n
 
 
+def one_stage_call(method):
+    """A stage call (``train``, ``finetune``) waits for another one still running in the same actor: the driver sends
+    a call again when the actor could not be reached, and the first may still be running there (a network blip, not
+    a restart); the second then resumes from what the first finished instead of training beside it."""
+
+    @functools.wraps(method)
+    def one_at_a_time(self, *args, **kwargs):
+        with self._stage_lock:
+            return method(self, *args, **kwargs)
+
+    return one_at_a_time
+
+
 class _StageActor:
     """A training stage in an actor; ``progress()`` answers while ``train()`` runs (two concurrent calls)."""
 
@@ -210,6 +224,7 @@ class _StageActor:
         self.threads = _set_threads()
         self._progress: dict | None = None
         self._lock = threading.Lock()
+        self._stage_lock = threading.Lock()  # one stage call at a time (one_stage_call)
         self._warnings: list[str] = []
 
     def _on_progress(self, p) -> None:
@@ -248,6 +263,7 @@ class TeacherActor(_StageActor):
         super().__init__(cfg_dict)
         self.index, self.out_dir, self.init = index, out_dir, init
 
+    @one_stage_call
     def train(self, stop_after: int | None = None) -> dict:
         """Train to the configured step count from the newest valid checkpoint; returns the TrainResult as a dict."""
         from distillflow.tasks.stages import train_teacher
@@ -262,6 +278,7 @@ class TeacherActor(_StageActor):
 class StudentActor(_StageActor):
     """Stage 2 (and the fine-tuning stages): trains on the Parquet shards into its stage folder."""
 
+    @one_stage_call
     def train(self, shard_paths: list[str], init_checkpoint: str | None, out_dir: str,
               stage_hash: str | None = None, stop_after: int | None = None,
               shard_sha256: list[str] | None = None) -> dict:
@@ -275,6 +292,7 @@ class StudentActor(_StageActor):
                                shard_sha256=shard_sha256)
         return asdict(result)
 
+    @one_stage_call
     def finetune(self, init_checkpoint: str, out_dir: str, self_annotated: list[str] | None = None,
                  stage_hash: str | None = None) -> dict:
         """Supervised fine-tuning (or, with self-annotated shards, semi-supervised distillation)."""

@@ -132,6 +132,7 @@ class _Group(actors._StageActor):
         with self._pid_lock:
             return dict(self._pids)
 
+    @actors.one_stage_call
     def _fit(self, args: dict) -> dict:
         """Run the stage on ``workers`` DDP workers; the TrainResult (as a dict) rank 0 posted."""
         from ray.train import RunConfig, ScalingConfig

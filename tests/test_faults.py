@@ -813,3 +813,30 @@ def test_a_stage_call_whose_actor_was_unreachable_is_sent_again_within_max_failu
     with pytest.raises(ray_session.exceptions.RayActorError):  # ray.max_failures = 0: the first failure stops it
         driver._follow(ProgressBoard(enabled=False), {"t0": actor}, {"t0": driver.StageCall(actor, "train")},
                        retries=0)
+
+
+def test_a_stage_call_sent_again_waits_for_the_first_still_running_in_its_actor():
+    """When the first call still runs (the actor was unreachable, not restarted), the one sent again starts only when
+    the first has returned: never two trainings of one stage folder side by side."""
+    import threading
+    import time as clock
+
+    class Stage:
+        def __init__(self):
+            self._stage_lock, self.running, self.most = threading.Lock(), 0, 0
+
+        @actors.one_stage_call
+        def train(self, n):
+            self.running += 1
+            self.most = max(self.most, self.running)
+            clock.sleep(0.2)
+            self.running -= 1
+            return n
+
+    stage = Stage()
+    threads = [threading.Thread(target=stage.train, args=(n,)) for n in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert stage.most == 1 and stage.train(7) == 7
