@@ -125,14 +125,13 @@ def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: lis
     dataset = open_dataset(spec)
     forwards = SharedForwards(device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
     predictors = {name: forwards.predictor(paths, ensemble=name == "ensemble") for name, paths in models.items()}
-    figure = figure_png(dataset[0], predictors)  # first: its network runs on sample 0 are the evaluation's too
     warnings: list[str] = []
-    results = evaluate_many(
+    results = evaluate_many(  # an empty dataset fails here, with the DataError that names it
         dataset, {key: forwards.predictor(paths, ensemble=name == "ensemble") for key, name, paths in todo},
         methods={key: name for key, name, _ in todo},
         # the models' evaluations say what their means leave out (each member's alone would repeat it)
         warns={key: (lambda m, name=name: warnings.append(f"{name}: {m}")) for key, name, _ in todo if name in models})
-    return {"results": results, "figure": figure, "warnings": warnings}
+    return {"results": results, "figure": figure_png(dataset[0], predictors), "warnings": warnings}
 
 
 #: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)

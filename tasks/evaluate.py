@@ -205,6 +205,8 @@ def evaluate_many(
     every ``predicts[key]`` in turn (so predictors that share work, e.g. an ensemble and its members, can share it
     sample by sample); {key: the result :func:`evaluate` gives, with ``wall_s``, the seconds of its own calls}."""
     name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
+    if not predicts:
+        return {}
     indices = range(len(dataset))
     if progress:
         from tqdm import tqdm
