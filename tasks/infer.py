@@ -210,6 +210,13 @@ def as_frames(img, name: str, *, bgr: bool = False) -> tuple[torch.Tensor, bool]
     return t.contiguous(), batched
 
 
+def flows_as_numpy(fw: torch.Tensor, bw: torch.Tensor, occ_fw: torch.Tensor, occ_bw: torch.Tensor) -> dict:
+    """:meth:`FlowModel.flows` of one pair as {"flow", "flow_bw", "occ", "occ_bw"}: H×W×2 float32, H×W bool."""
+    as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
+    return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
+            "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
+
+
 class FlowModel:
     """A trained flow network with its input convention: :meth:`predict` gives the flow of two frames (and the
     fw-bw confidence mask); ``info`` says what it is (arch, width, input_norm, the source file and step)."""
@@ -261,10 +268,7 @@ class FlowModel:
     def predict_both(self, img1: np.ndarray, img2: np.ndarray) -> dict[str, np.ndarray]:
         """Forward and backward flow of one pair of H×W×3 frames at full resolution and their fw-bw occlusion:
         {"flow", "flow_bw", "occ", "occ_bw"} as NumPy arrays (H×W×2 float32, H×W bool)."""
-        fw, bw, occ_fw, occ_bw = self.flows(as_frames(img1, "img1")[0], as_frames(img2, "img2")[0])
-        as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
-        return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
-                "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
+        return flows_as_numpy(*self.flows(as_frames(img1, "img1")[0], as_frames(img2, "img2")[0]))
 
     def __call__(self, sample: FlowSample) -> dict[str, np.ndarray]:
         """:meth:`predict_both` of a :class:`FlowSample` (what the evaluation calls)."""

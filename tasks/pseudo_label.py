@@ -13,7 +13,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import torch
 
-from distillflow.tasks.infer import load_flow_model, to_tensor
+from distillflow.tasks.infer import flows_as_numpy, load_flow_model, to_tensor
 from distillflow.tasks.occlusion import fb_occlusion
 from distillflow.tasks.sample import FlowSample
 from distillflow.tasks.train import predict_pair
@@ -149,21 +149,6 @@ def label_samples(members: Sequence[tuple[torch.nn.Module, dict]], samples: Iter
     return rows
 
 
-class EnsemblePredictor:
-    """Evaluation of the teacher ensemble itself: {"flow": averaged flow, "occ": its fw-bw occlusion}."""
-
-    def __init__(self, paths: Sequence[str | Path], *, device: torch.device, alpha1: float = 0.01,
-                 alpha2: float = 0.5):
-        self.members = load_members(paths, device=device)
-        self.device, self.alpha1, self.alpha2 = device, alpha1, alpha2
-
-    def __call__(self, sample: FlowSample) -> dict[str, np.ndarray]:
-        pred = ensemble_predict(self.members, to_tensor(sample.img1, self.device), to_tensor(sample.img2, self.device),
-                                alpha1=self.alpha1, alpha2=self.alpha2)
-        return {"flow": pred["flow_fw"][0].permute(1, 2, 0).cpu().numpy(),
-                "occ": pred["conf_fw"][0].cpu().numpy() < 0.5}
-
-
 class SharedForwards:
     """The evaluated models of a run (teacher 0, the ensemble, each member alone, the student) over one network run
     per (checkpoint, sample): teacher 0 is one of the members, and the ensemble is the average of the members'
@@ -199,15 +184,12 @@ class SharedForwards:
 
     def predictor(self, paths: Sequence[str], *, ensemble: bool = False) -> Callable[[FlowSample], dict]:
         """What the evaluation calls for the model of ``paths``: one checkpoint alone ({"flow", "flow_bw", "occ",
-        "occ_bw"}, as FlowModel.predict_both), or with ``ensemble`` the ensemble of them ({"flow", "occ"}, as
-        EnsemblePredictor)."""
+        "occ_bw"}, as FlowModel.predict_both), or with ``ensemble`` the ensemble of them ({"flow", "occ"}: the
+        members' average, :func:`combine_members`, and its fw-bw occlusion)."""
         paths = [str(p) for p in paths]
-        as_np = lambda t: t[0].permute(1, 2, 0).cpu().numpy()  # noqa: E731
 
         def one(sample: FlowSample) -> dict[str, np.ndarray]:
-            fw, bw, occ_fw, occ_bw = self.flows(paths[0], sample)
-            return {"flow": as_np(fw), "flow_bw": as_np(bw), "occ": as_np(occ_fw)[..., 0] > 0.5,
-                    "occ_bw": as_np(occ_bw)[..., 0] > 0.5}
+            return flows_as_numpy(*self.flows(paths[0], sample))
 
         def averaged(sample: FlowSample) -> dict[str, np.ndarray]:
             runs = [self.flows(p, sample) for p in paths]

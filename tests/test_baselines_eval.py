@@ -214,7 +214,8 @@ def test_an_ensemble_and_its_members_share_their_network_runs_and_equal_separate
 
     from distillflow.tasks.evaluate import evaluate_many
     from distillflow.tasks.infer import FlowModel, load_model
-    from distillflow.tasks.pseudo_label import EnsemblePredictor, SharedForwards
+    from distillflow.tasks.infer import to_tensor
+    from distillflow.tasks.pseudo_label import SharedForwards, ensemble_predict, load_members
     from tests.test_api import _checkpoint
 
     members = [_checkpoint(tmp_path / f"t{i}", seed=i) for i in range(3)]
@@ -222,8 +223,14 @@ def test_an_ensemble_and_its_members_share_their_network_runs_and_equal_separate
     dataset = open_dataset("synthetic?split=test&n=3&size=64x96")
     models = {"teacher0": [members[0]], "ensemble": members, "student": [student],
               **{f"member{i}": [p] for i, p in enumerate(members)}}
-    alone = {name: evaluate(dataset, EnsemblePredictor(paths, device=torch.device("cpu")) if name == "ensemble"
-                            else load_model(paths[0], device="cpu"), method=name)
+    loaded = load_members(members, device=torch.device("cpu"))
+
+    def ensemble(sample):  # the ensemble on its own: the labelling code's ensemble_predict
+        pred = ensemble_predict(loaded, to_tensor(sample.img1, "cpu"), to_tensor(sample.img2, "cpu"))
+        return {"flow": pred["flow_fw"][0].permute(1, 2, 0).numpy(), "occ": pred["conf_fw"][0].numpy() < 0.5}
+
+    alone = {name: evaluate(dataset, ensemble if name == "ensemble" else load_model(paths[0], device="cpu"),
+                            method=name)
              for name, paths in models.items()}
 
     runs = []
