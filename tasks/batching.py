@@ -10,7 +10,8 @@ building whole batches, delivered in step order). Since a batch is a function of
 the same with any number of workers, and resume stays bitwise. A worker decodes only the shard rows of its own
 steps (:class:`tasks.stages.ShardStream` decodes row by row), so each row is decoded once per epoch in all; when
 the objective names the shard of each step, the workers own whole shards (:class:`SpanLoader`), so each shard is
-also read once per epoch in all.
+also read once per epoch in all, and a batch crosses to the training process in one of its worker's reusable
+shared-memory slots.
 
 On the way to the device a batch travels in the narrowest dtype that holds it exactly (:func:`to_wire`: 0/1 masks
 and multiples of 1/255 as uint8, float16-exact values as float16), pinned when the device is CUDA, and is widened
@@ -352,12 +353,108 @@ def step_spans(group: Callable[[int], object], start: int, stop: int) -> Iterato
         yield first, stop
 
 
+#: byte alignment of each tensor in a slot (any dtype's view of the slot's bytes starts aligned)
+_SLOT_ALIGN = 64
+#: slots per span worker: batches built and not yet taken by the consumer (it takes them whenever it waits or draws)
+SLOTS_PER_WORKER = 4
+
+
+def _flatten(obj, tensors: list) -> object:
+    """``obj`` with each tensor (in dicts, lists, tuples) replaced by its index in ``tensors``, where it is put."""
+    if torch.is_tensor(obj):
+        tensors.append(obj)
+        return _TensorRef(len(tensors) - 1)
+    if isinstance(obj, dict):
+        return {k: _flatten(v, tensors) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_flatten(v, tensors) for v in obj)
+    return obj
+
+
+def _unflatten(skeleton, tensors: Sequence[torch.Tensor]) -> object:
+    """The inverse of :func:`_flatten`."""
+    if isinstance(skeleton, _TensorRef):
+        return tensors[skeleton.index]
+    if isinstance(skeleton, dict):
+        return {k: _unflatten(v, tensors) for k, v in skeleton.items()}
+    if isinstance(skeleton, (list, tuple)):
+        return type(skeleton)(_unflatten(v, tensors) for v in skeleton)
+    return skeleton
+
+
+class _TensorRef:
+    """Where a tensor stood in a batch sent through a slot."""
+
+    __slots__ = ("index",)
+
+    def __init__(self, index: int):
+        self.index = index
+
+    def __reduce__(self):
+        return _TensorRef, (self.index,)
+
+
+def _nbytes(dtype: torch.dtype, shape: tuple) -> int:
+    """The bytes of a tensor of ``dtype`` and ``shape``."""
+    return int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
+
+
+def buffer_bytes(specs: Sequence[tuple]) -> int:
+    """The bytes a slot's tensors ``(offset, dtype, shape, stride)`` span."""
+    return max((offset + _nbytes(dtype, shape) for offset, dtype, shape, _ in specs), default=0)
+
+
+def _slot_view(buffer: torch.Tensor, offset: int, dtype: torch.dtype, shape: tuple, stride: tuple) -> torch.Tensor:
+    """The tensor of ``dtype``, ``shape`` and (dense) ``stride`` at byte ``offset`` of a uint8 buffer."""
+    return buffer[offset:offset + _nbytes(dtype, shape)].view(dtype).as_strided(shape, stride)
+
+
+class _SlotWriter:
+    """A span worker's side of the batch transport: each batch's tensors are copied into one of the worker's
+    reusable shared-memory buffers (its slots) and only their places travel through the results queue. A fresh
+    shared-memory segment per batch, torch's own way across processes, costs its pages' faults and zeroing on
+    both sides each time: more than a third of a worker's time at KITTI size on 2 cores (docs/results.md).
+
+    ``busy[k]`` (shared) is 1 while slot k holds a batch the consumer has not copied out; ``free`` counts the free
+    slots (the consumer releases one after its copy)."""
+
+    def __init__(self, busy, free, stop):
+        self.busy, self.free, self.stop = busy, free, stop
+        self.buffers: list[torch.Tensor | None] = [None] * len(busy)
+
+    def pack(self, batch) -> tuple | None:
+        """``(skeleton, specs, slot, new_buffer)`` for ``batch`` (new_buffer: the slot's buffer when it was made
+        or grown for this batch, else None); None when the loader stopped while waiting for a free slot."""
+        tensors: list[torch.Tensor] = []
+        skeleton = _flatten(batch, tensors)
+        specs, size = [], 0
+        for t in tensors:
+            # the tensor's own memory layout (channels-last images stay channels-last: a kernel may round
+            # differently on another layout), or contiguous where it is not dense
+            stride = torch.empty_like(t, device="meta").stride()
+            specs.append((size, t.dtype, tuple(t.shape), stride))
+            size += -(-t.numel() * t.element_size() // _SLOT_ALIGN) * _SLOT_ALIGN
+        while not self.free.acquire(timeout=0.1):
+            if self.stop.is_set():
+                return None
+        slot = next(k for k in range(len(self.busy)) if not self.busy[k])
+        self.busy[slot] = 1
+        new = None
+        if self.buffers[slot] is None or self.buffers[slot].numel() < size:
+            new = self.buffers[slot] = torch.empty(max(size, 1), dtype=torch.uint8).share_memory_()
+        for t, spec in zip(tensors, specs):
+            _slot_view(self.buffers[slot], *spec).copy_(t)
+        return skeleton, specs, slot, new
+
+
 def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict] | None, wid: int,
-                 tasks, results, stop, taken) -> None:
+                 tasks, results, stop, taken, busy, free) -> None:
     """A span worker's loop: take the next span from the shared queue (``taken[2 wid : 2 wid + 2]`` records it at
-    once, in shared memory), build its steps in order, until it is given None or ``stop`` is set."""
+    once, in shared memory), build its steps in order and send each through a slot (:class:`_SlotWriter`), until
+    it is given None or ``stop`` is set."""
     _worker_init(wid)
     results.cancel_join_thread()  # told to stop only once the consumer is done: batches not yet sent may be dropped
+    writer = _SlotWriter(busy, free, stop)
     while (span := tasks.get()) is not None:
         taken[2 * wid], taken[2 * wid + 1] = span
         for step in range(*span):
@@ -367,7 +464,10 @@ def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict]
                 batch, exc = make_batch(step), None
             except Exception as err:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
                 batch, exc = None, err
-            results.put((step, batch, exc, counters() if counters else None, wid))
+            packed = None
+            if exc is None and (packed := writer.pack(batch)) is None:
+                return
+            results.put((step, packed, exc, counters() if counters else None, wid))
 
 
 class SpanLoader:
@@ -379,7 +479,10 @@ class SpanLoader:
     straddles two shards reads the second one too), not by every worker. At most ``workers + 1`` spans are in
     flight (queued or being built, and not yet all delivered): the batches built ahead of the consumer are bounded
     by ``(workers + 1) × `` the longest span. Which worker builds a span changes nothing in its batches (a step's
-    batch depends on the step alone). ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s.
+    batch depends on the step alone). A batch travels in one of its worker's reusable shared-memory slots
+    (:class:`_SlotWriter`, :data:`SLOTS_PER_WORKER` each) and is copied out of it as soon as the consumer waits or
+    draws (into pinned memory with ``pin_memory``): the batches it yields are its own. ``wait_s`` /
+    ``wait_first_s`` as :class:`Prefetcher`'s.
     """
 
     _waited = Prefetcher._waited
@@ -396,8 +499,14 @@ class SpanLoader:
         self._spans = step_spans(group, start, stop)
         self._results, self._stop, self._tasks = context.Queue(), context.Event(), context.Queue()
         self._taken = context.Array("q", [-1] * (2 * workers), lock=False)  # each worker's span: first, end
+        # each worker's slots: busy flags (shared) and a count of the free ones; the consumer's copies of the
+        # buffers, by (worker, slot)
+        self._busy = [context.Array("b", SLOTS_PER_WORKER, lock=False) for _ in range(workers)]
+        self._free = [context.Semaphore(SLOTS_PER_WORKER) for _ in range(workers)]
+        self._buffers: dict[tuple[int, int], torch.Tensor] = {}
         self._procs = [context.Process(target=_span_worker, args=(make_batch, counters, w, self._tasks,
-                                                                  self._results, self._stop, self._taken),
+                                                                  self._results, self._stop, self._taken,
+                                                                  self._busy[w], self._free[w]),
                                        daemon=True)
                        for w in range(workers)]
         for proc in self._procs:
@@ -419,7 +528,7 @@ class SpanLoader:
         """Take one built batch into the stash (waiting for it when ``block``); False when none was there."""
         while True:
             try:
-                step, batch, exc, counters, wid = self._results.get(timeout=1.0 if block else 0.0)
+                step, packed, exc, counters, wid = self._results.get(timeout=1.0 if block else 0.0)
                 break
             except queue.Empty:
                 if not block:
@@ -432,8 +541,26 @@ class SpanLoader:
                                            f"{doing}; see its output above")
         if counters is not None:
             self._counters[wid] = counters
-        self._stash[step] = (batch, exc)
+        self._stash[step] = (None if packed is None else self._unpack(wid, *packed), exc)
         return True
+
+    def _unpack(self, wid: int, skeleton, specs, slot: int, new_buffer: torch.Tensor | None):
+        """The batch a worker sent in its ``slot``, copied out (into pinned memory with ``pin_memory``) and the
+        slot given back to the worker."""
+        if new_buffer is not None:
+            self._buffers[wid, slot] = new_buffer
+        used = buffer_bytes(specs)
+        source = self._buffers[wid, slot][:used]
+        # one copy of the slot's bytes, the batch's tensors views of it. Into torch's own allocation (64-byte aligned
+        # as the tensors of an in-process batch: a vectorised kernel's result may depend on the alignment), by
+        # numpy's copy (one thread: torch's would spin OpenMP threads on the cores the workers are using)
+        own = source.pin_memory() if self.pin_memory else torch.empty(used, dtype=torch.uint8)
+        if not self.pin_memory:
+            np.copyto(own.numpy(), source.numpy())
+        tensors = [_slot_view(own, *spec) for spec in specs]
+        self._busy[wid][slot] = 0
+        self._free[wid].release()
+        return _unflatten(skeleton, tensors)
 
     def __iter__(self) -> Iterator[tuple[int, dict]]:
         self._dispatch()
@@ -450,7 +577,7 @@ class SpanLoader:
             if step == self._flight[0][1] - 1:
                 self._flight.pop(0)
                 self._dispatch()
-            yield step, _pinned(batch) if self.pin_memory else batch
+            yield step, batch
 
     def input_counters(self) -> dict:
         """The workers' reader counters summed (as of the batches received so far; {} without them)."""
@@ -475,6 +602,7 @@ class SpanLoader:
             q.cancel_join_thread()
             q.close()
         self._stash.clear()
+        self._buffers.clear()
 
 
 def default_loader_workers(*, configured: int, device_type: str, num_cpus: float) -> int:

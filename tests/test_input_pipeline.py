@@ -235,6 +235,40 @@ def test_workers_that_own_shards_read_each_once_an_epoch_and_straddling_batches_
     assert straddling > 0 and reads[True] <= 6 + straddling and reads[True] < reads[False], reads
 
 
+def _odd_batch(step):
+    """A batch of every kind a slot must carry, its size growing with the step (slots are grown and reused)."""
+    g = torch.Generator().manual_seed(step)
+    image = torch.rand(2, 5 + step, 7, 3, generator=g).permute(0, 3, 1, 2)  # channels-last, as the student's
+    return {"tensors": {"image": image, "mask": image[:, :1] > 0.5, "half": image.to(torch.bfloat16),
+                        "strided": torch.rand(6, 8, generator=g)[:, ::2], "scalar": torch.tensor(step),
+                        "empty": torch.zeros(0, 3)},
+            "codes": {"image": "f32", "mask": None}, "step": step, "pair": ("a", step)}
+
+
+def test_span_worker_slots_carry_every_batch_with_its_dtype_layout_and_values():
+    """More steps than a worker has slots, batches growing: each arrives as built in-process, dtypes, values and
+    the strides of dense tensors (channels-last images stay channels-last) included, and owned by the consumer
+    (the slot it came in is reused for later batches while the earlier ones are kept)."""
+    from distillflow.tasks.batching import SLOTS_PER_WORKER, SpanLoader
+
+    steps = 4 * SLOTS_PER_WORKER
+    loader = SpanLoader(_odd_batch, 0, steps, workers=2, group=lambda step: step // 3)
+    try:
+        got = list(loader)
+    finally:
+        loader.close()
+    assert [s for s, _ in got] == list(range(steps))
+    for step, batch in got:
+        want = _odd_batch(step)
+        assert (batch["codes"], batch["step"], batch["pair"]) == (want["codes"], step, ("a", step))
+        for key, t in want["tensors"].items():
+            b = batch["tensors"][key]
+            assert b.dtype == t.dtype and b.shape == t.shape and torch.equal(b, t), (step, key)
+            if key != "strided":  # a tensor with gaps travels contiguous
+                assert b.stride() == t.stride(), (step, key, b.stride(), t.stride())
+    assert not got[0][1]["tensors"]["image"].is_contiguous()
+
+
 def test_a_span_worker_that_dies_is_named_with_the_steps_it_was_building():
     from distillflow.tasks.batching import SpanLoader
 
