@@ -5,13 +5,12 @@ order of each epoch is a permutation drawn from ``(seed, epoch)``. Nothing about
 checkpoint beyond the step; augmentations draw from an RNG seeded by ``(seed, step, j)``.
 
 Batches are built ahead of the step (:func:`batch_loader`): by a background thread of the training process
-(``loader_workers = 0``), or by that many worker processes (a torch ``DataLoader`` over the steps, each worker
-building whole batches, delivered in step order). Since a batch is a function of its step only, the batches are
-the same with any number of workers, and resume stays bitwise. A worker decodes only the shard rows of its own
-steps (:class:`tasks.stages.ShardStream` decodes row by row), so each row is decoded once per epoch in all; when
-the objective names the shard of each step, the workers own whole shards (:class:`SpanLoader`), so each shard is
-also read once per epoch in all, and a batch crosses to the training process in one of its worker's reusable
-shared-memory slots.
+(``loader_workers = 0``), or by that many worker processes (:class:`SpanLoader`: each worker builds whole batches,
+the first free one takes the next step, delivered in step order). Since a batch is a function of its step only,
+the batches are the same with any number of workers, and resume stays bitwise. A worker decodes only the shard
+rows of its own steps (:class:`tasks.stages.ShardStream` decodes row by row), so each row is decoded once per epoch
+in all; when the objective names the shard of each step, the workers own whole shards, so each shard is also read
+once per epoch in all. A batch crosses to the training process in one of its worker's reusable shared-memory slots.
 
 On the way to the device a batch travels in the narrowest dtype that holds it exactly (:func:`to_wire`: 0/1 masks
 and multiples of 1/255 as uint8, float16-exact values as float16), pinned when the device is CUDA, and is widened
@@ -246,26 +245,6 @@ class Prefetcher:
         self._thread.join(timeout=5)
 
 
-class _StepBatches(torch.utils.data.Dataset):
-    """Item i is the batch of step ``start + i`` (or the exception building it raised, re-raised by the consumer
-    as it was), with the worker's id and its reader's counters (``counters()``, None without one)."""
-
-    def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int,
-                 counters: Callable[[], dict] | None = None):
-        self.make, self.start, self.stop, self.counters = make_batch, start, stop, counters
-
-    def __len__(self) -> int:
-        return self.stop - self.start
-
-    def __getitem__(self, i: int) -> tuple[dict | None, BaseException | None, int, dict | None]:
-        info = torch.utils.data.get_worker_info()
-        try:
-            batch, exc = self.make(self.start + i), None
-        except Exception as err:  # noqa: BLE001 - handed to the consumer, raised there with its own type and text
-            batch, exc = None, err
-        return batch, exc, info.id if info is not None else 0, self.counters() if self.counters else None
-
-
 def _worker_init(_: int) -> None:
     """One thread per worker process: the workers are the parallelism."""
     import cv2
@@ -287,56 +266,6 @@ def _worker_context() -> multiprocessing.context.BaseContext:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(_PRELOAD)
     return context
-
-
-class WorkerLoader:
-    """Builds the batches of steps ``start..stop-1`` in ``workers`` processes (torch DataLoader), ``depth``
-    batches ahead per worker, in step order. ``wait_s`` / ``wait_first_s`` as :class:`Prefetcher`'s."""
-
-    _waited = Prefetcher._waited
-
-    def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int, depth: int = 2,
-                 pin_memory: bool = False, counters: Callable[[], dict] | None = None):
-        if workers < 1:
-            raise ValueError(f"WorkerLoader needs at least 1 worker, got {workers}")
-        context = _worker_context()
-        self.start = start
-        self.wait_s = self.wait_first_s = 0.0
-        self._counters: dict[int, dict] = {}  # each worker's latest counters
-        # its own generator: creating the workers draws a seed from it, never from the training's torch RNG
-        self._loader = torch.utils.data.DataLoader(
-            _StepBatches(make_batch, start, stop, counters), batch_size=None, shuffle=False, num_workers=workers,
-            prefetch_factor=depth, worker_init_fn=_worker_init, multiprocessing_context=context,
-            pin_memory=pin_memory, generator=torch.Generator().manual_seed(0))
-        self._iter = None
-
-    def __iter__(self) -> Iterator[tuple[int, dict]]:
-        self._iter = iter(self._loader)
-        step = self.start
-        while True:
-            t0 = time.perf_counter()
-            try:
-                batch, exc, worker, counters = next(self._iter)
-            except StopIteration:
-                return
-            finally:
-                self._waited(time.perf_counter() - t0)
-            if exc is not None:
-                raise exc
-            if counters is not None:
-                self._counters[worker] = counters
-            yield step, batch
-            step += 1
-
-    def input_counters(self) -> dict:
-        """The workers' reader counters summed (as of the batches delivered so far; {} without them)."""
-        return sum_counters(self._counters.values())
-
-    def close(self) -> None:
-        """Stop the worker processes."""
-        it, self._iter = self._iter, None
-        if it is not None and hasattr(it, "_shutdown_workers"):
-            it._shutdown_workers()
 
 
 def step_spans(group: Callable[[int], object], start: int, stop: int) -> Iterator[tuple[int, int]]:
@@ -470,16 +399,23 @@ def _span_worker(make_batch: Callable[[int], dict], counters: Callable[[], dict]
             results.put((step, packed, exc, counters() if counters else None, wid))
 
 
+def _own_span(step: int) -> int:
+    """Each step its own span (a loader without shards to own)."""
+    return step
+
+
 class SpanLoader:
     """Builds the batches of steps ``start..stop-1`` in ``workers`` processes that each build whole spans of steps
-    (:func:`step_spans` of ``group``: the steps that read one shard), delivered in step order.
+    (:func:`step_spans` of ``group``: the steps that read one shard; each step its own span without a ``group``),
+    delivered in step order.
 
     The spans wait in one queue and a worker takes the next when it has built its last (the first free worker
     gets it, so a slow span never holds up the others), so each shard is read by one worker an epoch (a batch that
-    straddles two shards reads the second one too), not by every worker. At most ``workers + 1`` spans are in
-    flight (queued or being built, and not yet all delivered): the batches built ahead of the consumer are bounded
-    by ``(workers + 1) × `` the longest span. Which worker builds a span changes nothing in its batches (a step's
-    batch depends on the step alone). A batch travels in one of its worker's reusable shared-memory slots
+    straddles two shards reads the second one too), not by every worker. Spans are handed out while fewer than
+    ``workers + 1`` are in flight (queued or being built, and not yet all delivered) or fewer than ``workers ×
+    depth`` steps are: the batches built ahead of the consumer are bounded by the larger of ``(workers + 1) ×`` the
+    longest span and ``workers × depth``. Which worker builds a span changes nothing in its batches (a step's batch
+    depends on the step alone). A batch travels in one of its worker's reusable shared-memory slots
     (:class:`_SlotWriter`, :data:`SLOTS_PER_WORKER` each) and is copied out of it as soon as the consumer waits or
     draws (into pinned memory with ``pin_memory``): the batches it yields are its own. ``wait_s`` /
     ``wait_first_s`` as :class:`Prefetcher`'s.
@@ -488,15 +424,16 @@ class SpanLoader:
     _waited = Prefetcher._waited
 
     def __init__(self, make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int,
-                 group: Callable[[int], object], pin_memory: bool = False,
+                 group: Callable[[int], object] | None = None, depth: int = 2, pin_memory: bool = False,
                  counters: Callable[[], dict] | None = None):
         if workers < 1:
             raise ValueError(f"SpanLoader needs at least 1 worker, got {workers}")
         context = _worker_context()
-        self.start, self.stop, self.pin_memory = start, stop, pin_memory
+        self.start, self.stop, self.pin_memory, self.depth = start, stop, pin_memory, depth
         self.wait_s = self.wait_first_s = 0.0
         self._counters: dict[int, dict] = {}
-        self._spans = step_spans(group, start, stop)
+        self._spans = step_spans(group or _own_span, start, stop)
+        self._next = start  # the next step to deliver
         self._results, self._stop, self._tasks = context.Queue(), context.Event(), context.Queue()
         self._taken = context.Array("q", [-1] * (2 * workers), lock=False)  # each worker's span: first, end
         # each worker's slots: busy flags (shared) and a count of the free ones; the consumer's copies of the
@@ -516,8 +453,10 @@ class SpanLoader:
         self._closed = False
 
     def _dispatch(self) -> None:
-        """Queue spans while fewer than workers + 1 are in flight."""
-        while len(self._flight) < len(self._procs) + 1:
+        """Queue spans while fewer than workers + 1 spans or workers × depth steps are in flight."""
+        workers = len(self._procs)
+        while (len(self._flight) < workers + 1
+               or (self._flight[-1][1] if self._flight else self._next) - self._next < workers * self.depth):
             span = next(self._spans, None)
             if span is None:
                 return
@@ -574,6 +513,7 @@ class SpanLoader:
             batch, exc = self._stash.pop(step)
             if exc is not None:
                 raise exc
+            self._next = step + 1
             if step == self._flight[0][1] - 1:
                 self._flight.pop(0)
                 self._dispatch()
@@ -632,21 +572,18 @@ def sum_counters(parts) -> dict:
 
 def batch_loader(make_batch: Callable[[int], dict], start: int, stop: int, *, workers: int, depth: int = 2,
                  pin_memory: bool = False, wire: bool = False, counters: Callable[[], dict] | None = None,
-                 group: Callable[[int], object] | None = None) -> "Prefetcher | WorkerLoader | SpanLoader":
-    """The batches of steps ``start..stop-1``, built ahead: in a thread (``workers`` = 0) or in worker processes;
-    with ``wire`` as :func:`to_wire` batches (widen them with :func:`from_wire`); ``pin_memory`` for a CUDA device;
-    ``counters``: the batch builder's reader counters, summed over the workers by ``input_counters()``; ``group``
-    (the shard a step reads): workers own whole spans of steps of one group (:class:`SpanLoader`), else each
-    worker builds every ``workers``-th step."""
+                 group: Callable[[int], object] | None = None) -> "Prefetcher | SpanLoader":
+    """The batches of steps ``start..stop-1``, built ahead: in a thread (``workers`` = 0) or in worker processes
+    (:class:`SpanLoader`); with ``wire`` as :func:`to_wire` batches (widen them with :func:`from_wire`);
+    ``pin_memory`` for a CUDA device; ``counters``: the batch builder's reader counters, summed over the workers by
+    ``input_counters()``; ``group`` (the shard a step reads): workers own whole spans of steps of one group, else
+    the first free worker builds the next step; ``depth`` batches ahead per worker at least."""
     if wire:
         make_batch = functools.partial(_wired, make_batch)
     if workers <= 0:
         return Prefetcher(make_batch, start, stop, depth=depth, pin_memory=pin_memory, counters=counters)
-    if group is not None:
-        return SpanLoader(make_batch, start, stop, workers=workers, group=group, pin_memory=pin_memory,
-                          counters=counters)
-    return WorkerLoader(make_batch, start, stop, workers=workers, depth=depth, pin_memory=pin_memory,
-                        counters=counters)
+    return SpanLoader(make_batch, start, stop, workers=workers, group=group, depth=depth, pin_memory=pin_memory,
+                      counters=counters)
 
 
 def _wired(make_batch: Callable[[int], dict], step: int) -> dict:

@@ -9,7 +9,7 @@ import torch
 
 from distillflow import benchmarks as bm
 from distillflow.tasks import checkpoint as ckpt
-from distillflow.tasks.batching import (WorkerLoader, batch_loader, default_loader_workers, from_wire, sum_counters,
+from distillflow.tasks.batching import (SpanLoader, batch_loader, default_loader_workers, from_wire, sum_counters,
                                         to_wire)
 from distillflow.tasks.config import config_hash, load_config
 from distillflow.tasks.errors import ConfigError, DataError
@@ -65,10 +65,7 @@ def _fails_at_3(step):
 
 @pytest.mark.parametrize("owned", [False, True])
 def test_a_worker_error_reaches_the_step_with_its_type_and_text(owned):
-    from distillflow.tasks.batching import SpanLoader
-
-    loader = (SpanLoader(_fails_at_3, 0, 6, workers=2, group=lambda step: step // 2) if owned
-              else WorkerLoader(_fails_at_3, 0, 6, workers=2))
+    loader = SpanLoader(_fails_at_3, 0, 6, workers=2, group=(lambda step: step // 2) if owned else None)
     seen = []
     with pytest.raises(DataError, match=r"^shard changed at step 3; rerun `distillflow label`$"):
         for step, batch in loader:
@@ -177,7 +174,7 @@ def _streaming_student(paths, *, batch: int):
 
 def _loaded(paths, steps: int, *, workers: int, owned: bool):
     """The batches of steps 0..steps-1 of a fresh streaming student (batches of 2) built by ``workers`` processes
-    (owning whole shards or taking every workers-th step), and the readers' counters."""
+    (owning whole shards or taking one step at a time), and the readers' counters."""
     fresh = _streaming_student(paths, batch=2)
     loader = batch_loader(fresh.make_batch, 0, steps, workers=workers, counters=fresh.stream.counters,
                           group=fresh.step_group if owned else None)
@@ -188,7 +185,6 @@ def _loaded(paths, steps: int, *, workers: int, owned: bool):
 
 
 @pytest.mark.slow
-@pytest.mark.filterwarnings("ignore:This DataLoader will create 3 worker processes")
 def test_any_worker_count_gives_todays_batches_and_decodes_each_row_once_an_epoch(tmp_path):
     """One epoch (3 shards × 4 rows, batches of 2) built in-process and by 1, 2 and 3 workers: the same batches bit
     for bit, and over all the workers of a loader every shard's rows are decoded exactly once (the workers hold
@@ -199,7 +195,7 @@ def test_any_worker_count_gives_todays_batches_and_decodes_each_row_once_an_epoc
     steps = len(objective.stream) // 2
     inline = _batches(objective.make_batch, 0, steps, workers=0)
     for workers in (1, 2, 3):
-        for owned in (False, True):  # every workers-th step / whole shards per worker
+        for owned in (False, True):  # each step to the first free worker / whole shards per worker
             got, counters = _loaded(paths, steps, workers=workers, owned=owned)
             _assert_same(inline, got)
             assert counters["decoded"] == {(0, s): 4 for s in range(3)}, (workers, counters)

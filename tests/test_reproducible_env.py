@@ -13,7 +13,7 @@ import ray
 import torch
 
 from distillflow.tasks import REPRODUCIBLE_ENV
-from distillflow.tasks.batching import WorkerLoader
+from distillflow.tasks.batching import SpanLoader
 
 CHECK = "import os, sys; import orchestrator.cli; print(os.environ.get('MKL_CBWR'), 'torch' in sys.modules)"
 
@@ -42,7 +42,7 @@ def _env_batch(step: int) -> dict:
 @pytest.mark.ray
 def test_ray_workers_and_loader_workers_have_it(ray_session):
     assert ray.get(_worker_env.remote()) == "AUTO,STRICT"
-    loader = WorkerLoader(_env_batch, 0, 1, workers=1)
+    loader = SpanLoader(_env_batch, 0, 1, workers=1)
     try:
         (_, batch), = list(loader)
     finally:
