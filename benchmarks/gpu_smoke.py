@@ -363,7 +363,8 @@ def check_input_rate(sizes: SmokeSizes, *, device: torch.device, workdir: Path, 
     paths = [write_input_shard(workdir / f"input-rate-{k}.parquet", size=sizes.rows, rows=rows, seed=30 + k)["path"]
              for k in range(2)]
     log(f"gpu-smoke: input rate of {workers} loader workers, {sizes.rows[0]}x{sizes.rows[1]} rows")
-    rate = loader_rate(paths, workers=workers, crop=sizes.train, batch=sizes.batch, epochs=1)
+    rate = loader_rate(paths, workers=workers, crop=sizes.train, batch=sizes.batch, epochs=1,
+                       pin_memory=device.type == "cuda")  # as the student's loader runs there
     need = sizes.batch / (student_ms / 1e3)
     out = {"loader_workers": workers, "rows": list(sizes.rows), "crop": list(sizes.train),
            "samples_per_s": rate["samples_per_s"], "step_needs_samples_per_s": need,

@@ -14,10 +14,11 @@ from distillflow.benchmarks.input_pipeline import samples_per_s_per_core, studen
 
 
 def loader_rate(paths: Sequence[str], *, workers: int, crop: tuple[int, int], batch: int, epochs: int,
-                seed: int = 0) -> dict:
-    """Samples/s of the student's loader (``workers`` processes, every shard streamed: cache_mb 0) over ``epochs``
-    epochs of ``paths``, timed from its first batch to its last (the workers' start-up left out), and its readers'
-    counters: rows decoded per (epoch, shard) and shard reads, summed over the workers."""
+                seed: int = 0, pin_memory: bool = False) -> dict:
+    """Samples/s of the student's loader (``workers`` processes, every shard streamed: cache_mb 0; batches copied
+    into pinned memory with ``pin_memory``, as for a CUDA device) over ``epochs`` epochs of ``paths``, timed from
+    its first batch to its last (the workers' start-up left out), and its readers' counters: rows decoded per
+    (epoch, shard) and shard reads, summed over the workers."""
     from distillflow.tasks.batching import batch_loader
     from distillflow.tasks.config import load_config
     from distillflow.tasks.stages import ShardStream, StudentObjective
@@ -25,7 +26,7 @@ def loader_rate(paths: Sequence[str], *, workers: int, crop: tuple[int, int], ba
     cfg = load_config(preset="demo", overrides=[f"student.crop=[{crop[0]}, {crop[1]}]", f"student.batch_size={batch}"])
     objective = StudentObjective(cfg, ShardStream(list(paths), seed=seed, cache_mb=0), seed=seed)
     steps = epochs * len(objective.stream) // batch
-    loader = batch_loader(objective.make_batch, 0, steps, workers=workers, wire=True,
+    loader = batch_loader(objective.make_batch, 0, steps, workers=workers, wire=True, pin_memory=pin_memory,
                           counters=objective.stream.counters, group=objective.step_group)
     arrivals = []
     try:
