@@ -328,7 +328,7 @@ def _nbytes(dtype: torch.dtype, shape: tuple) -> int:
     return int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
 
 
-def buffer_bytes(specs: Sequence[tuple]) -> int:
+def _buffer_bytes(specs: Sequence[tuple]) -> int:
     """The bytes a slot's tensors ``(offset, dtype, shape, stride)`` span."""
     return max((offset + _nbytes(dtype, shape) for offset, dtype, shape, _ in specs), default=0)
 
@@ -342,7 +342,7 @@ class _SlotWriter:
     """A span worker's side of the batch transport: each batch's tensors are copied into one of the worker's
     reusable shared-memory buffers (its slots) and only their places travel through the results queue. A fresh
     shared-memory segment per batch, torch's own way across processes, costs its pages' faults and zeroing on
-    both sides each time: more than a third of a worker's time at KITTI size on 2 cores (docs/results.md).
+    both sides each time: about a quarter of a worker's CPU time at KITTI size on 2 cores (docs/results.md).
 
     ``busy[k]`` (shared) is 1 while slot k holds a batch the consumer has not copied out; ``free`` counts the free
     slots (the consumer releases one after its copy)."""
@@ -488,7 +488,7 @@ class SpanLoader:
         slot given back to the worker."""
         if new_buffer is not None:
             self._buffers[wid, slot] = new_buffer
-        used = buffer_bytes(specs)
+        used = _buffer_bytes(specs)
         source = self._buffers[wid, slot][:used]
         # one copy of the slot's bytes, the batch's tensors views of it. Into torch's own allocation (64-byte aligned
         # as the tensors of an in-process batch: a vectorised kernel's result may depend on the alignment), by
