@@ -121,7 +121,7 @@ class BenchSettings:
     # student_input.worker_scaling: the loader with 1 and 2 workers over scaling_epochs epochs of scaling_shards
     # shards of scaling_rows rows of input_kitti_size, batches of scaling_batch input_kitti_crop crops. Six epochs
     # (18 spans of one shard): the last span, built by one worker while the other has none left, is a run's tail,
-    # not its rate, and weighs 3× less than over 2 epochs (docs/results.md: the same code read 1.62–1.73 over 2
+    # not its rate, and weighs 3× less than over 2 epochs (docs/results.md: the same code read 1.62–1.87 over 2
     # epochs, 1.88–2.07 over 6)
     scaling_shards: int = 3
     scaling_rows: int = 6
