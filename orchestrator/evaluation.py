@@ -126,12 +126,21 @@ def _evaluate(cfg_dict: dict, spec: str, models: dict[str, list[str]], todo: lis
     forwards = SharedForwards(device=device, alpha1=cfg.alpha1, alpha2=cfg.alpha2)
     predictors = {name: forwards.predictor(paths, ensemble=name == "ensemble") for name, paths in models.items()}
     warnings: list[str] = []
+    figure: list[bytes] = []
+
+    def draw_first(i: int, sample) -> None:
+        if i == 0:  # while the network runs on sample 0 are the evaluation's, shared
+            figure.append(figure_png(sample, predictors))
+
     results = evaluate_many(  # an empty dataset fails here, with the DataError that names it
         dataset, {key: forwards.predictor(paths, ensemble=name == "ensemble") for key, name, paths in todo},
         methods={key: name for key, name, _ in todo},
         # the models' evaluations say what their means leave out (each member's alone would repeat it)
-        warns={key: (lambda m, name=name: warnings.append(f"{name}: {m}")) for key, name, _ in todo if name in models})
-    return {"results": results, "figure": figure_png(dataset[0], predictors), "warnings": warnings}
+        warns={key: (lambda m, name=name: warnings.append(f"{name}: {m}")) for key, name, _ in todo if name in models},
+        after_sample=draw_first)
+    if not figure:  # nothing left to evaluate: the figure's own runs
+        figure.append(figure_png(dataset[0], predictors))
+    return {"results": results, "figure": figure[0], "warnings": warnings}
 
 
 #: the evaluation of one benchmark, as a Ray task (CPU: a reusable worker)

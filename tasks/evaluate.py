@@ -200,10 +200,12 @@ def evaluate_many(
     methods: Mapping[Any, str],
     warns: Mapping[Any, Callable[[str], None] | None] | None = None,
     progress: bool = False,
+    after_sample: Callable[[int, FlowSample], None] | None = None,
 ) -> dict[Any, dict[str, Any]]:
     """:func:`evaluate` of several predictors in one pass over the dataset: each sample is read once and given to
     every ``predicts[key]`` in turn (so predictors that share work, e.g. an ensemble and its members, can share it
-    sample by sample); {key: the result :func:`evaluate` gives, with ``wall_s``, the seconds of its own calls}."""
+    sample by sample; ``after_sample(i, sample)`` runs once they all have, while that work is still shared);
+    {key: the result :func:`evaluate` gives, with ``wall_s``, the seconds of its own calls}."""
     name = getattr(require_labelled(dataset), "name", "") or type(dataset).__name__
     if not predicts:
         return {}
@@ -219,6 +221,8 @@ def evaluate_many(
             t0 = time.perf_counter()
             tallies[key].add(sample, predict(sample))
             tallies[key].wall_s += time.perf_counter() - t0
+        if after_sample is not None:
+            after_sample(i, sample)
     warns = warns or {}
     out = {}
     for key, tally in tallies.items():

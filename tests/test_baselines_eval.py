@@ -209,9 +209,11 @@ def test_teachers_row_is_mean_and_std_over_the_members():
 def test_an_ensemble_and_its_members_share_their_network_runs_and_equal_separate_evaluations(tmp_path, monkeypatch):
     """evaluate_many over SharedForwards (what the eval stage runs): teacher 0, the ensemble of 3 members, each
     member alone and a student give the results that evaluating each model on its own gives, bitwise, with one
-    network run per (checkpoint, sample): 4 × 3 instead of 3 + 9 + 9 + 3."""
+    network run per (checkpoint, sample): 4 × 3 instead of 3 + 9 + 9 + 3, the flow figure drawn after sample 0
+    (as the eval stage does) adding none."""
     import torch
 
+    from distillflow.orchestrator.evaluation import figure_png
     from distillflow.tasks.evaluate import evaluate_many
     from distillflow.tasks.infer import FlowModel, load_model
     from distillflow.tasks.infer import to_tensor
@@ -237,9 +239,18 @@ def test_an_ensemble_and_its_members_share_their_network_runs_and_equal_separate
     flows = FlowModel.flows
     monkeypatch.setattr(FlowModel, "flows", lambda self, a, b: runs.append(1) or flows(self, a, b))
     forwards = SharedForwards(device=torch.device("cpu"))
-    shared = evaluate_many(dataset, {name: forwards.predictor(paths, ensemble=name == "ensemble")
-                                     for name, paths in models.items()}, methods={name: name for name in models})
+    predictors = {name: forwards.predictor(paths, ensemble=name == "ensemble") for name, paths in models.items()}
+    seen = []
+
+    def after(i, sample):  # the eval stage draws its figure here: from the runs the evaluation already made
+        before = len(runs)
+        if i == 0:
+            figure_png(sample, predictors)
+        seen.append((i, before, len(runs)))
+
+    shared = evaluate_many(dataset, predictors, methods={name: name for name in models}, after_sample=after)
     assert len(runs) == 4 * len(dataset)
+    assert seen == [(i, 4 * (i + 1), 4 * (i + 1)) for i in range(len(dataset))]
     for name in models:
         assert shared[name].pop("wall_s") >= 0
         assert shared[name] == alone[name], name
