@@ -1,6 +1,6 @@
 """Parquet pseudo-label shards: one row per image pair, each tensor one byte blob per row (format 3).
 
-Format 3 (written since issue 15; DESIGN §2 "Parquet shard"). H, W are one size per shard; ``s =
+Format 3 (the format written now; DESIGN §2 "Parquet shard"). H, W are one size per shard; ``s =
 distillflow.flow_scale`` (64) and ``t = distillflow.spread_scale`` (16):
 
 ================  ===========================================  ==================================================

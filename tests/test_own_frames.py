@@ -1,4 +1,4 @@
-"""Defaults on a user's frames (issue #27): on real training data the teachers start from a synthetic pre-training
+"""Defaults on a user's frames: on real training data the teachers start from a synthetic pre-training
 trained inside the run (RUN/pretrain) and the crops follow the frame size; synthetic data keep the presets as
 they are."""
 
@@ -150,3 +150,29 @@ def test_the_real_scene_recipe_resolves_to_its_own_settings(real_data):
     resolved, lines = resolve_real_defaults(cfg)
     assert resolved == cfg and not pretrain_on(cfg)
     assert "from frames of 388×584" in lines[1]
+
+
+def _recipe_overrides() -> list[str]:
+    """The ``--set`` values of docs/results.md's real-scene command (the block that trains on the dev scenes)."""
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text(encoding="utf-8")
+    block = next(b for b in re.findall(r"```bash\n(.*?)```", text, flags=re.S) if "runs/middlebury-600" in b)
+    words = shlex.split(block.replace("\\\n", " "))
+    return [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+
+
+def test_the_real_scene_recipe_anneals_every_member_and_the_student():
+    """docs/results.md's recipe ends each stage annealed: every ensemble member (a teacher's last ``keep``
+    checkpoints) and the student's final checkpoint follow at least ckpt_every steps at a tenth of the peak, and
+    the peak holds for most of each stage (the measurement behind it is in that section)."""
+    from distillflow.tasks.train import lr_factor
+
+    sets = [s for s in _recipe_overrides() if not s.startswith("teacher.init_checkpoint")]
+    cfg = load_config(overrides=sets)
+    for stage, members in ((cfg.teacher, cfg.labels.members_per_teacher), (cfg.student, 1)):
+        factors = [lr_factor(stage.optim, steps=stage.steps, step=s) for s in range(stage.steps)]
+        assert sum(f == 1.0 for f in factors) >= 0.8 * stage.steps, stage.optim
+        first_member = stage.steps - (members - 1) * stage.ckpt_every  # the step of the oldest member's checkpoint
+        assert all(f <= 0.1 for f in factors[first_member - stage.ckpt_every:]), (stage.optim, first_member)

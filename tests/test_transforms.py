@@ -358,7 +358,7 @@ def test_affine_downscale_crop_composed_equal_the_chain_up_to_interpolation(samp
                 assert err.mean() <= 0.25, (k, seed, key, err.mean())
                 assert ((a[conf] > 0.5) != (b[conf] > 0.5)).mean() <= 0.03, (k, seed, conf)
                 assert a[conf].dtype == b[conf].dtype and set(np.unique(a[conf])) <= {0, 1}
-            # the teacher's label is kept where the match leaves the crop, in the fused path too (issue 12 §1)
+            # the teacher's label is kept where the match leaves the crop, in the fused path too
             y, x = np.mgrid[0:64, 0:96]
             tx = x + a["flow_fw"][..., 0]
             leaves = (tx < -0.5) | (tx >= 95.5)
