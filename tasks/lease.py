@@ -35,6 +35,7 @@ import tempfile
 import threading
 import time
 import uuid
+from pathlib import Path
 from typing import Callable
 
 from distillflow.tasks.errors import ConfigError
@@ -54,7 +55,7 @@ class RunDirectoryBusy(ConfigError):
 def _space() -> str:
     """Where a pid names the same process: this boot and pid namespace (Linux), else just the host name."""
     parts = []
-    for path, read in (("/proc/sys/kernel/random/boot_id", lambda p: open(p).read().strip()),
+    for path, read in (("/proc/sys/kernel/random/boot_id", lambda p: Path(p).read_text().strip()),
                        ("/proc/self/ns/pid", os.readlink)):
         with contextlib.suppress(OSError):
             parts.append(read(path))

@@ -27,10 +27,13 @@ def subprocess_env(**extra: str) -> dict:
 
 def start_cli(*args: str, env: dict | None = None, log_dir: Path | None = None) -> subprocess.Popen:
     """Start ``python -m orchestrator ARGS`` as the leader of a new session (its local Ray joins that session)."""
-    out = open(log_dir / "stdout.txt", "ab") if log_dir else subprocess.DEVNULL
-    err = open(log_dir / "stderr.txt", "ab") if log_dir else subprocess.DEVNULL
-    return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
-                            stdout=out, stderr=err, start_new_session=True)
+    if log_dir is None:
+        return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    # the child holds its own copies of the log files: the parent's are closed once it has started
+    with open(log_dir / "stdout.txt", "ab") as out, open(log_dir / "stderr.txt", "ab") as err:
+        return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
+                                stdout=out, stderr=err, start_new_session=True)
 
 
 def short_temp_dir(prefix: str) -> str:
