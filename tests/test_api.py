@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import shlex
 import subprocess
 import sys
@@ -20,8 +19,7 @@ from distillflow.tasks import checkpoint as ckpt
 from distillflow.tasks.errors import CheckpointError, InputError
 from distillflow.tasks.export import MODEL_FILE, export_checkpoint, model_record, save_model_file
 from distillflow.tasks.stages import model_extra
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.doc_helpers import doc_block
 
 
 def _checkpoint(folder: Path, *, step: int = 3, seed: int = 0) -> str:
@@ -205,10 +203,7 @@ def test_a_finished_stage_leaves_model_pt_equal_to_its_last_checkpoint(tmp_path)
 
 def _readme_block(lang: str, first: str) -> str:
     """The README's ```lang block whose first line starts with ``first``."""
-    blocks = re.findall(rf"```{lang}\n(.*?)```", (REPO / "README.md").read_text(), flags=re.S)
-    found = [b for b in blocks if b.lstrip().startswith(first)]
-    assert found, f"README.md has no ```{lang} block starting with {first!r}"
-    return found[0]
+    return doc_block("README.md", lang, where=lambda b: b.lstrip().startswith(first), what=f"starting with {first!r}")
 
 
 def test_readme_python_api_and_export_commands_run_as_written(tmp_path, monkeypatch):

@@ -5,6 +5,7 @@ they are."""
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,7 @@ from distillflow.tasks.config import PRESETS, config_hash, load_config
 from distillflow.tasks.errors import ConfigError
 from distillflow.tasks.stages import (pretrain_config, pretrain_on, relative_crop, resolve_real_defaults,
                                       teacher_stage_hash, train_teacher)
+from tests.doc_helpers import doc_block
 
 #: a pre-training small enough for a test: the demo recipe on 4 synthetic scenes
 SMALL_PRETRAIN = "synthetic?split=train&n=4&size=64x96"
@@ -154,11 +156,8 @@ def test_the_real_scene_recipe_resolves_to_its_own_settings(real_data):
 
 def _recipe_overrides() -> list[str]:
     """The ``--set`` values of docs/results.md's real-scene command (the block that trains on the dev scenes)."""
-    import re
-    import shlex
-
-    text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text(encoding="utf-8")
-    block = next(b for b in re.findall(r"```bash\n(.*?)```", text, flags=re.S) if "runs/middlebury-600" in b)
+    block = doc_block("docs/results.md", "bash", where=lambda b: "runs/middlebury-600" in b,
+                      what="running the real-scene recipe (runs/middlebury-600)")
     words = shlex.split(block.replace("\\\n", " "))
     return [words[i + 1] for i, w in enumerate(words) if w == "--set"]
 
