@@ -155,7 +155,7 @@ class TeacherConfig(StageConfig):
     max_occluded: float = 0.5
     #: weights of the pyramid levels, finest first (flows[0] is the full-resolution flow). DDFlow's code (the
     #: paper does not say) computes every loss on the full-resolution flow only: [1.0]. More entries add coarser
-    #: levels (the student's coarse targets are then confidence-weighted)
+    #: levels (the student has its own key, student.level_weights)
     level_weights: list[float] = field(default_factory=lambda: [1.0])
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     #: start every teacher from this checkpoint's weights (e.g. a teacher of the synthetic demo, then adapt it to
@@ -232,6 +232,10 @@ class StudentConfig(StageConfig):
     smooth_weight: float = 0.1
     #: photometric loss of variant 1 (census, ssim, brightness, brightness+ssim); variant 2 has none
     photometric: str = "census"
+    #: weights of the distillation loss per pyramid level, finest first, as teacher.level_weights (its own key: the
+    #: student's levels need not follow the teachers'); coarser targets are confidence-weighted downsamplings of the
+    #: pseudo-labels. [1.0] = the full-resolution flow only, as DDFlow's code
+    level_weights: list[float] = field(default_factory=lambda: [1.0])
     #: the teacher whose final weights start the student: teacher<i> with i < teacher.count
     init_from: str = "teacher0"
     transforms: TransformConfig = field(default_factory=TransformConfig)
@@ -613,6 +617,8 @@ def validate(cfg: Config) -> Config:
     s = cfg.student
     _check(s.variant in (1, 2), "student.variant", s.variant, "1 (occlusion view) or 2 (confidence view)")
     _check(s.photometric in PHOTOMETRIC, "student.photometric", s.photometric, f"one of {', '.join(PHOTOMETRIC)}")
+    _check(len(s.level_weights) >= 1 and all(w >= 0 for w in s.level_weights), "student.level_weights",
+           s.level_weights, "a non-empty list of weights >= 0")
     tr = s.transforms
     for key in ("superpixel_prob", "affine_prob", "downscale_prob", "color_prob"):
         _check(0 <= getattr(tr, key) <= 1, f"student.transforms.{key}", getattr(tr, key), "a probability in [0, 1]")

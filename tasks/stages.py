@@ -97,7 +97,7 @@ def student_loss_floor(cfg: Config) -> float | None:
     occlusion view (its photometric term has no such floor)."""
     if cfg.student.variant != 2:
         return None
-    levels = 1.0 + sum(cfg.teacher.level_weights[1:6])  # the networks predict 5 levels below full resolution
+    levels = 1.0 + sum(cfg.student.level_weights[1:6])  # the networks predict 5 levels below full resolution
     return float(2 * 2 * losses.robust(torch.zeros(())) * levels)
 
 
@@ -494,9 +494,9 @@ class StudentObjective:
             # L2_2 = Ldis + 0.1·Lsmo, Ldis = Σψ(wᵀ − w̃)·Mᵀ/ΣMᵀ, both directions
             dis = (losses.distillation_loss(fw[0], batch["flow_fw"], batch["conf_fw"])
                    + losses.distillation_loss(bw[0], batch["flow_bw"], batch["conf_bw"]))
-            # optional coarser levels (teacher.level_weights[1:]; the paper's default is full resolution only):
+            # optional coarser levels (student.level_weights[1:]; DDFlow's code: full resolution only):
             # confidence-weighted targets, w_k = area(w·M)/area(M), never averages over unconfident pixels
-            for level, weight in enumerate(self.cfg.teacher.level_weights[1:], start=1):
+            for level, weight in enumerate(s.level_weights[1:], start=1):
                 if level >= len(fw):
                     break
                 size = tuple(fw[level].shape[-2:])
