@@ -461,6 +461,42 @@ def test_brightness_ssim_is_the_sum_of_both_losses():
 
 
 
+def test_the_students_levels_are_its_own_key():
+    """The student's distillation levels follow student.level_weights, not the teachers': with 2 teacher levels and
+    the student's default it is the full-resolution Ldis alone; with student levels (1, ½) the half-resolution Ldis on
+    the confidence-weighted targets is added at ½."""
+    from distillflow.tasks.config import load_config
+    from distillflow.tasks.stages import StudentObjective
+    from distillflow.tasks.train import confidence_weighted_downsample
+
+    g = torch.Generator().manual_seed(3)
+    full, half = torch.randn(2, 2, 8, 12, generator=g), torch.randn(2, 2, 4, 6, generator=g)
+
+    class Fixed(torch.nn.Module):
+        """Returns the same two-level pyramid for any input pair (forward, then backward batch)."""
+
+        def forward(self, a, b):
+            return [full, half]
+
+    batch = {"img1": torch.rand(1, 3, 8, 12, generator=g), "img2": torch.rand(1, 3, 8, 12, generator=g),
+             "flow_fw": torch.randn(1, 2, 8, 12, generator=g), "flow_bw": torch.randn(1, 2, 8, 12, generator=g),
+             "conf_fw": (torch.rand(1, 1, 8, 12, generator=g) > 0.3).float(),
+             "conf_bw": (torch.rand(1, 1, 8, 12, generator=g) > 0.3).float()}
+    fw, bw = [full[:1], half[:1]], [full[1:], half[1:]]
+    at_full = distillation_loss(fw[0], batch["flow_fw"], batch["conf_fw"]) + distillation_loss(
+        bw[0], batch["flow_bw"], batch["conf_bw"])
+    coarse = sum(distillation_loss(f[1], *confidence_weighted_downsample(batch[flow], batch[conf], (4, 6)))
+                 for f, flow, conf in ((fw, "flow_fw", "conf_fw"), (bw, "flow_bw", "conf_bw")))
+    dis = {}
+    for name, student_levels in (("default", []), ("two", ["student.level_weights=[1.0, 0.5]"])):
+        cfg = load_config(preset="tiny", overrides=["teacher.level_weights=[1.0, 0.5]", *student_levels])
+        _, terms = StudentObjective(cfg, stream=None, seed=0).loss(Fixed(), batch, step=0)
+        dis[name] = float(terms["dis"])
+    assert dis["default"] == pytest.approx(float(at_full), rel=1e-6)
+    assert dis["two"] == pytest.approx(float(at_full + 0.5 * coarse), rel=1e-6)
+    assert dis["two"] > dis["default"] * 1.05
+
+
 def test_coarse_student_targets_are_confidence_weighted():
     """A 2×2 block with flows 4, 4, 4 (confident) and 100 (unconfident) downsamples to 4·½ = 2 px at half resolution
     (an area average over all four would give 14.25·½); a block with one confident pixel of four is unconfident."""
