@@ -764,6 +764,7 @@ _UNHASHED |= {("labels", "frames")}
 
 #: keys hashed only away from their default, so that run directories made before they existed keep their hash
 _HASHED_UNLESS_DEFAULT = {(_stage, "precision"): "fp32" for _stage in ("teacher", "student", "finetune")}
+_HASHED_UNLESS_DEFAULT[("student", "level_weights")] = [1.0]
 
 
 def _strip(data: dict, prefix: tuple = ()) -> dict:

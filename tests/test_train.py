@@ -283,6 +283,19 @@ def test_precision_setting_is_checked_and_hashed_only_away_from_fp32():
         tiny_cfg("student.precision=fp8")
 
 
+def test_the_students_levels_are_hashed_only_away_from_full_resolution():
+    """student.level_weights came after run directories existed: at its default it is left out of what is hashed
+    (those runs keep their student's hash), any other value retrains the student."""
+    from distillflow.tasks.config import _strip, config_hash, to_dict
+
+    default, levels = tiny_cfg(), tiny_cfg("student.level_weights=[1.0, 0.5]")
+    assert default.student.level_weights == [1.0]
+    assert "level_weights" not in _strip(to_dict(default))["student"]
+    assert _strip(to_dict(levels))["student"]["level_weights"] == [1.0, 0.5]
+    assert config_hash(levels, section="student") != config_hash(default, section="student")
+    assert config_hash(levels, section="teacher") == config_hash(default, section="teacher")
+
+
 def test_under_autocast_the_warp_grid_and_the_flows_stay_float32():
     """bf16 features warped under autocast: sampled on a float32 grid (as the float32 warp of the same values,
     then rounded to bf16), handed back in bf16; IRR-PWC's flows under autocast are float32."""
