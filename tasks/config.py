@@ -598,8 +598,10 @@ def validate(cfg: Config) -> Config:
     _check(t.photometric in PHOTOMETRIC, "teacher.photometric", t.photometric, f"one of {', '.join(PHOTOMETRIC)}")
     _check(0 <= t.warmup_fraction < 1, "teacher.warmup_fraction", t.warmup_fraction, "0 <= fraction < 1")
     _check(0 < t.max_occluded <= 1, "teacher.max_occluded", t.max_occluded, "a share in (0, 1]; 1 = no guard")
-    _check(len(t.level_weights) >= 1 and all(w >= 0 for w in t.level_weights), "teacher.level_weights",
-           t.level_weights, "a non-empty list of weights >= 0")
+    for name in ("teacher", "student"):
+        weights = getattr(cfg, name).level_weights
+        _check(len(weights) >= 1 and all(w >= 0 for w in weights), f"{name}.level_weights", weights,
+               "a non-empty list of weights >= 0")
     _check(t.keep >= 1, "teacher.keep", t.keep, "at least 1")
     _check(t.pretrain in PRETRAIN, "teacher.pretrain", t.pretrain, f"one of {', '.join(PRETRAIN)}")
     _check(not (t.pretrain == "on" and t.init_checkpoint), "teacher.pretrain", t.pretrain,
@@ -617,8 +619,6 @@ def validate(cfg: Config) -> Config:
     s = cfg.student
     _check(s.variant in (1, 2), "student.variant", s.variant, "1 (occlusion view) or 2 (confidence view)")
     _check(s.photometric in PHOTOMETRIC, "student.photometric", s.photometric, f"one of {', '.join(PHOTOMETRIC)}")
-    _check(len(s.level_weights) >= 1 and all(w >= 0 for w in s.level_weights), "student.level_weights",
-           s.level_weights, "a non-empty list of weights >= 0")
     tr = s.transforms
     for key in ("superpixel_prob", "affine_prob", "downscale_prob", "color_prob"):
         _check(0 <= getattr(tr, key) <= 1, f"student.transforms.{key}", getattr(tr, key), "a probability in [0, 1]")

@@ -3,6 +3,7 @@ session (and the local Ray it started) by process id, find leaked processes, and
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -27,11 +28,10 @@ def subprocess_env(**extra: str) -> dict:
 
 def start_cli(*args: str, env: dict | None = None, log_dir: Path | None = None) -> subprocess.Popen:
     """Start ``python -m orchestrator ARGS`` as the leader of a new session (its local Ray joins that session)."""
-    if log_dir is None:
-        return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     # the child holds its own copies of the log files: the parent's are closed once it has started
-    with open(log_dir / "stdout.txt", "ab") as out, open(log_dir / "stderr.txt", "ab") as err:
+    with contextlib.ExitStack() as logs:
+        out, err = ([logs.enter_context(open(log_dir / name, "ab")) for name in ("stdout.txt", "stderr.txt")]
+                    if log_dir else (subprocess.DEVNULL, subprocess.DEVNULL))
         return subprocess.Popen([PYTHON, "-m", "distillflow", *args], cwd=REPO, env=env or subprocess_env(),
                                 stdout=out, stderr=err, start_new_session=True)
 
