@@ -17,6 +17,7 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
+from distillflow.tasks.train import cpu_name  # noqa: F401  (re-exported: the bench reports name the CPU)
 
 #: targets of the headline figures: (benchmark, measure) -> (comparison, threshold)
 TARGETS: dict[tuple[str, str], tuple[str, float]] = {
@@ -167,18 +168,6 @@ def bench_settings(*, quick: bool, device: torch.device) -> BenchSettings:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Device, timing and ratios
-
-def cpu_name() -> str:
-    """The CPU model name (from /proc/cpuinfo where present)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown CPU"
-
 
 def device_info(device: torch.device) -> dict:
     """Device name (CPU model or CUDA name), torch version, torch threads and CPU count."""

@@ -1,12 +1,15 @@
 """Single-process stages, data and metrics (no Ray).
 
-Importing the package sets the environment that makes CPU results reproducible from one process to the next,
-before torch loads MKL (it reads the variable once, at load): ``MKL_CBWR=AUTO,STRICT``, MKL's conditional numerical
-reproducibility. Without it MKL's vector maths (``torch.exp`` on CPU, used by the smoothness loss) chooses its code
-path once per process (within one process the same values gave the same exp at every buffer offset tried), so the
-same tiny student on 2 threads ended with one of two or three results in its last bits (5 fresh processes of 34), and
-a run resumed in a new process could not end bitwise equal to the uninterrupted one. A user's own value wins. Code
-that imports torch before ``tasks`` (a notebook) should set the variable itself.
+Importing the package sets the environment that makes CPU results reproducible from one process to the next:
+``MKL_CBWR=AUTO,STRICT``, MKL's conditional numerical reproducibility (fixed code path, cache sizes and reductions;
+strict for its gemm). MKL reads the variable once, at its first call: set after ``import torch`` but before the first
+matmul it takes effect, after it not. In a student's step MKL computes the cost volume's batched matmuls
+(models/correlation.py): ``MKL_CBWR=COMPATIBLE`` changes them and the student's weights, while ``torch.exp``,
+``torch.log`` and the convolutions (oneDNN) give the same bits under every value tried. On an Intel Xeon (commit
+799164f), without the variable, the same tiny student on 2 threads ended with one of two or three results in its last
+bits (5 fresh processes of 34; 0 of 32 with it); on an AMD EPYC it gives the same bits in every process even without
+it (24 of 24). A user's own value wins. Code that calls MKL before importing ``tasks`` (a notebook's first matmul)
+should set it itself.
 """
 
 import os as _os

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,20 @@ def choose_device(name: str = "auto") -> torch.device:
 
         raise ConfigError(f"device = {name!r} but no CUDA device is visible; use device=auto or device=cpu")
     return torch.device(name)
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_name() -> str:
+    """The CPU model name (from /proc/cpuinfo where present): MKL's code paths differ by CPU model, so checkpoints
+    record it beside the thread count (a stretch trained on another model cannot be bitwise the same)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
 
 
 def normalize_images(x: torch.Tensor, mode: str) -> torch.Tensor:
@@ -434,7 +449,7 @@ def train(objective: Objective, model: torch.nn.Module, stage: StageConfig, *, o
                 log.flush()  # before the checkpoint: a resume from it never lacks the lines up to its step
                 path = ckpt.save_checkpoint(fs, done_steps, model=model, optimizer=optimizer, scheduler=scheduler,
                                             extra=dict(extra, step=done_steps, loss_ema=_host(ema),
-                                                       torch_threads=torch.get_num_threads(),
+                                                       torch_threads=torch.get_num_threads(), cpu=cpu_name(),
                                                        grad_scaler=scaler_state(scaler)), keep=stage.keep)
                 checkpoints = [str(p) for _, p in ckpt.list_checkpoints(fs)]
                 if done_steps >= total:

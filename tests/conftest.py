@@ -18,7 +18,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # up to 2 s late, and its start takes a few such looks. The tests run dozens of seconds-long stages, so they look
 # every 0.5 s (two DDP tests: 124 s → 83 s on 2 cores); a real stage runs for hours and keeps Ray's default.
 os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.5")
-from distillflow import tasks  # noqa: E402,F401  (sets MKL_CBWR before torch loads MKL: results equal across processes)
+from distillflow import tasks  # noqa: E402,F401  (sets MKL_CBWR before MKL's first call: equal bits across processes)
 
 
 def _free_port() -> int:

@@ -73,10 +73,10 @@ def assert_same_model(a, b) -> None:
 
 def assert_same_student(a, b) -> None:
     """The student (2 torch threads) ends bitwise equal to the reference. After a driver kill it has differed (up
-    to 4.5e-4): one cause was found (MKL choosing its code path per process, fixed by MKL_CBWR, tasks/__init__.py),
-    but a mismatch was still seen after that fix (a known defect, see README limits), so that case must still agree
-    to 1e-3 and is reported as a warning, naming the first kept checkpoint that differs and the torch thread counts
-    each side's checkpoints recorded (a training with another thread count gives other bits)."""
+    to 4.5e-4) on an Intel Xeon: one cause was fixed there (MKL_CBWR, tasks/__init__.py), and a mismatch was seen once
+    more after the fix; on the AMD EPYC it has never differed (README limits). So that case must still agree to 1e-3
+    and is reported as a warning naming the first kept checkpoint that differs and the torch thread count and CPU
+    model each side's checkpoints recorded (another count or another CPU gives other bits)."""
     try:
         assert_same_model(a, b)
     except AssertionError as err:
@@ -89,13 +89,19 @@ def assert_same_student(a, b) -> None:
 
 
 def _where_students_part(mine: Path, theirs: Path) -> str:
-    """The first checkpoint step both folders keep at which the models differ, and each side's thread counts."""
+    """The first checkpoint step both folders keep at which the models differ, and each side's thread counts and
+    CPU models."""
     kept = dict(ckpt.list_checkpoints(theirs))
     first = next((s for s, p in ckpt.list_checkpoints(mine) if s in kept and not all(
         torch.equal(x, y) for x, y in zip(model_tensors(p).values(), model_tensors(kept[s]).values()))), None)
-    threads = {name: [ckpt.load_checkpoint(p)["extra"].get("torch_threads") for _, p in ckpt.list_checkpoints(f)]
-               for name, f in (("resumed", mine), ("reference", theirs))}
-    return f"first differing kept checkpoint: step {first}; torch threads per kept checkpoint: {threads}"
+    recorded = {"resumed": _threads_and_cpu(mine), "reference": _threads_and_cpu(theirs)}
+    return f"first differing kept checkpoint: step {first}; (torch threads, CPU) per kept checkpoint: {recorded}"
+
+
+def _threads_and_cpu(folder: Path) -> list[tuple]:
+    """(torch threads, CPU model) that each kept checkpoint of ``folder`` recorded."""
+    extras = [ckpt.load_checkpoint(p)["extra"] for _, p in ckpt.list_checkpoints(folder)]
+    return [(e.get("torch_threads"), e.get("cpu")) for e in extras]
 
 
 def assert_same_shards(folder: Path, reference: Path) -> None:

@@ -1,6 +1,7 @@
 """Every process of a run computes with MKL's conditional numerical reproducibility (MKL_CBWR=AUTO,STRICT), set
-before torch loads MKL: without it the same student step gave one of two or three results in its last bits from one
-process to the next (tasks/__init__.py), so a resumed run could not end bitwise equal to an uninterrupted one."""
+before MKL's first call: without it, on an Intel Xeon, the same student step gave one of two or three results in its
+last bits from one process to the next (tasks/__init__.py), so a resumed run could not end bitwise equal to an
+uninterrupted one."""
 
 from __future__ import annotations
 

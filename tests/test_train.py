@@ -21,7 +21,7 @@ from distillflow.tasks.metrics import occlusion_f1
 from distillflow.tasks.pseudo_label import ensemble_predict
 from distillflow.tasks.stages import TeacherObjective, open_training_data, teacher_stage_hash, train_teacher
 from distillflow.tasks.synthetic import SyntheticScenes
-from distillflow.tasks.train import build_stage_model, choose_device, seed_everything, train
+from distillflow.tasks.train import build_stage_model, choose_device, cpu_name, seed_everything, train
 
 #: ``device=cpu``: these tests promise bitwise-equal resumes, which CUDA's atomics-based backward kernels do not give
 TINY = ["train_data=[\"synthetic?split=train&n=6&size=64x96\"]", "teacher.steps=8", "teacher.ckpt_every=2",
@@ -56,6 +56,8 @@ def test_resume_from_a_mid_run_checkpoint_is_bitwise_equal(tmp_path):
     for k, v in sa["optimizer"]["state"].items():
         for name in ("exp_avg", "exp_avg_sq"):
             assert torch.equal(v[name], sb["optimizer"]["state"][k][name])
+    # each checkpoint names what its bits depend on beyond the config: the thread count and the CPU model
+    assert sb["extra"]["torch_threads"] == torch.get_num_threads() and sb["extra"]["cpu"] == cpu_name() != ""
 
 
 def test_teachers_can_start_from_a_checkpoint_of_the_same_network_only(tmp_path):
