@@ -19,6 +19,7 @@ import torch
 
 from distillflow.tasks.train import cpu_name  # noqa: F401  (re-exported: the bench reports name the CPU)
 
+
 #: targets of the headline figures: (benchmark, measure) -> (comparison, threshold)
 TARGETS: dict[tuple[str, str], tuple[str, float]] = {
     ("train_step", "fraction_of_peak"): (">=", 0.25),

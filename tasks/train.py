@@ -49,7 +49,7 @@ def choose_device(name: str = "auto") -> torch.device:
 @functools.lru_cache(maxsize=1)
 def cpu_name() -> str:
     """The CPU model name (from /proc/cpuinfo where present): MKL's code paths differ by CPU model, so checkpoints
-    record it beside the thread count (a stretch trained on another model cannot be bitwise the same)."""
+    record it beside the thread count (a stretch trained on another model need not give the same bits)."""
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:
             for line in fh:
