@@ -8,22 +8,23 @@ from typing import Callable
 
 import torch
 
-from ..models import build_model
 from ..tasks.runtime import AutocastForward, autocast_dtype
 from ..tasks.training.stages import TeacherObjective, open_training_data
+from ..tasks.training.train import build_stage_model
 from .flops import count_flops, op_time_shares, peak_cases
 from .harness import BenchSettings, demo_config, interleave, log, median, paired_ratio, synthetic_spec
 
 
 def teacher_step_fn(*, size: tuple[int, int], batch: int, width: float, device: torch.device,
-                    precision: str = "fp32") -> Callable[[], float]:
+                    precision: str = "fp32", levels: int = 6) -> Callable[[], float]:
     """One teacher training step on a fixed batch (occlusion-masked loss, after the warm-up), as a callable;
-    ``precision`` bf16: the forward under autocast, as ``teacher.precision`` trains it (fp16 is not benchmarked)."""
+    ``precision`` bf16: the forward under autocast, as ``teacher.precision`` trains it (fp16 is not benchmarked);
+    ``levels``: the network's pyramid levels (``model.levels``)."""
     cfg = demo_config([f"model.width={width}", f"teacher.crop=[{size[0]}, {size[1]}]",
-                        f"teacher.batch_size={batch}",
+                        f"teacher.batch_size={batch}", f"model.levels={levels}",
                         "train_data=" + json.dumps([synthetic_spec(n=max(2, batch), size=size)])])
     torch.manual_seed(0)
-    model = build_model(cfg.model.arch, width=cfg.model.width).to(device).train()
+    model = build_stage_model(cfg).to(device).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.teacher.optim.lr)
     objective = TeacherObjective(cfg, open_training_data(cfg.train_data), seed=0)
     data = {k: v.to(device) for k, v in objective.make_batch(0).items()}
@@ -79,7 +80,27 @@ def bench_train_step(settings: BenchSettings, *, device: torch.device) -> dict:
     for kind, share in op_time_shares(steps[key], device=device).items():
         out[f"time_share_{kind}_{key}"] = share
     out.update(bench_bf16_vs_fp32(settings, device=device))
+    out.update(bench_levels(settings, device=device))
     return out
+
+
+#: the demo's teacher step (crop, batch, width) and the pyramid depths compared on it
+DEMO_STEP = {"size": (64, 96), "batch": 4, "width": 0.5}
+LEVELS_COMPARED = (6, 4)
+
+
+def bench_levels(settings: BenchSettings, *, device: torch.device) -> dict:
+    """The demo's teacher step (64×96 crops, batch 4, width 0.5) with a 4-level IRR-PWC over the paper's 6 levels,
+    interleaved rounds (median of per-round ratios: < 1 = the shallower network is faster): on frames this small the
+    6-level network pads 96 columns to 128 and its coarsest levels are 1×2 pixels (``model.levels``)."""
+    steps = {f"levels{n}": teacher_step_fn(device=device, levels=n, **DEMO_STEP) for n in LEVELS_COMPARED}
+    log(f"train_step: levels {LEVELS_COMPARED[1]} vs {LEVELS_COMPARED[0]} at the demo's step, {settings.repeats} rounds")
+    times = interleave(steps, repeats=settings.repeats, device=device)
+    few, paper = LEVELS_COMPARED[1], LEVELS_COMPARED[0]
+    return {f"demo_step_ms_levels{paper}": median(times[f"levels{paper}"]) * 1e3,
+            f"demo_step_ms_levels{few}": median(times[f"levels{few}"]) * 1e3,
+            # levels 4 vs 6 = a 4-level step's time / a 6-level step's, per round, median
+            f"levels{few}_vs_{paper}": paired_ratio(times[f"levels{few}"], times[f"levels{paper}"])}
 
 
 def bench_bf16_vs_fp32(settings: BenchSettings, *, device: torch.device) -> dict:

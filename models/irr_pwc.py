@@ -28,10 +28,12 @@ from .correlation import cost_volume, num_displacements
 from .pyramid import PYRAMID_CHANNELS, FeaturePyramid
 from .warp import warp
 
-__all__ = ["IRRPWC", "FLOW_SCALE"]
+__all__ = ["IRRPWC", "FLOW_SCALE", "LEVELS"]
 
 #: flow inside the shared decoder, per full-resolution pixel (IRR-PWC's div_flow = 0.05)
 FLOW_SCALE = 0.05
+#: the pyramid depths the decoder can start from: 6 (the paper's, 1/64) down to 3 (1/8); the finest is always 1/4
+LEVELS = (3, 4, 5, 6)
 
 
 class IRRPWC(FlowNet):
@@ -42,15 +44,19 @@ class IRRPWC(FlowNet):
     min_size = 32
 
     def __init__(self, *, width: float = 1.0, pyramid_channels: Sequence[int] = PYRAMID_CHANNELS,
-                 common_channels: int = 32, max_displacement: int = 4, convs_per_level: int = 2):
+                 common_channels: int = 32, max_displacement: int = 4, convs_per_level: int = 2, levels: int = 6):
         super().__init__(width=width, pyramid_channels=tuple(pyramid_channels), common_channels=common_channels,
-                         max_displacement=max_displacement, convs_per_level=convs_per_level)
+                         max_displacement=max_displacement, convs_per_level=convs_per_level, levels=levels)
         if len(pyramid_channels) != 6:
             raise ValueError(f"pyramid_channels needs 6 levels, got {tuple(pyramid_channels)}")
-        self.max_displacement = max_displacement
+        if levels not in LEVELS:
+            raise ValueError(f"levels must be one of {LEVELS} (the coarsest pyramid level the decoder starts at), "
+                             f"got {levels!r}")
+        self.max_displacement, self.levels = max_displacement, levels
+        self.multiple = 2 ** levels  # the coarsest level's stride: inputs are padded to a multiple of it
         n_corr = num_displacements(max_displacement=max_displacement)
         common = scaled(common_channels, self.width)
-        self.pyramid = FeaturePyramid(pyramid_channels, width=self.width, convs_per_level=convs_per_level)
+        self.pyramid = FeaturePyramid(pyramid_channels[:levels], width=self.width, convs_per_level=convs_per_level)
         # one 1×1 conv per used level (2..6), index 0 = level 2
         self.reduce = nn.ModuleList(conv(c, common, kernel=1) for c in self.pyramid.channels[1:])
         self.decoder = DenseDecoder(n_corr + common + 2, width=self.width)
@@ -63,7 +69,7 @@ class IRRPWC(FlowNet):
         feats = self.pyramid(torch.cat([img1, img2], dim=0))
         u = None  # the shared decoder's flow: full-resolution pixels × FLOW_SCALE, the same units at every level
         preds = []
-        for level in range(5, 0, -1):  # pyramid index 5 = level 6 (1/64) ... 1 = level 2 (1/4)
+        for level in range(self.levels - 1, 0, -1):  # pyramid index 5 = level 6 (1/64) ... 1 = level 2 (1/4)
             f1, f2 = feats[level][:b], feats[level][b:]
             stride = 2 ** (level + 1)
             if u is None:

@@ -18,7 +18,7 @@ import yaml
 from .errors import ConfigError
 
 PHOTOMETRIC = ("census", "ssim", "brightness", "brightness+ssim")
-SCHEDULES = ("constant", "pwcnet_plus", "warmup_then_pwcnet_plus", "disrupted", "step")
+SCHEDULES = ("constant", "pwcnet_plus", "warmup_then_pwcnet_plus", "disrupted", "step", "one_cycle")
 #: ``teacher.members``: which checkpoints of a teacher are its ensemble members
 MEMBERS = ("last", "cycles")
 CROP_RULES = ("auto", "fixed", "relative")
@@ -45,6 +45,10 @@ class ModelConfig:
     #: channel multiplier of every layer (1.0 = the paper's feature pyramid 16/32/64/96/128/192 channels); smaller
     #: is faster and less accurate
     width: float = 1.0
+    #: pyramid levels of irr_pwc: the decoder starts at level ``levels`` (1/2^levels resolution) and refines down to
+    #: 1/4; 6 is the paper's (1/64, ±256 px of search at the coarsest level), fewer cost less and pad less on small
+    #: frames (frames are padded to a multiple of 2^levels); 3 to 6
+    levels: int = 6
 
 
 @dataclass
@@ -61,7 +65,9 @@ class OptimConfig:
     #: end annealed to lr / 10240); warmup_then_pwcnet_plus (ours, the paper presets: lr through the teacher's
     #: warm-up, then pwcnet_plus stretched over the steps after it, so the occlusion-aware phase starts at lr; a
     #: stage without a warm-up: pwcnet_plus); disrupted (an exponential decay to cycle_decay per cycle of
-    #: cycle_steps, restarted at lr; the old paper reading); step (DDFlow's code: × cycle_decay every cycle_steps)
+    #: cycle_steps, restarted at lr; the old paper reading); step (DDFlow's code: × cycle_decay every cycle_steps);
+    #: one_cycle (ours, the short CPU presets: a linear rise from lr / 25 to lr over the first 30 % of the steps,
+    #: then a cosine fall to lr / 10⁴, PyTorch's OneCycleLR defaults)
     schedule: str = "constant"
     #: disrupted and step schedules: length of one cycle in steps (DDFlow's code: 80k)
     cycle_steps: int = 100000
@@ -468,9 +474,10 @@ def _preset_tiny() -> dict:
 
 
 def _preset_demo() -> dict:
-    """About 13 minutes on 2 idle CPU cores (teachers ~6.5 min in parallel, labels ~1, student ~5.5, eval).
+    """About 13 minutes on 2 idle CPU cores (teachers ~6.3 min in parallel, labels ~0.8, student ~5.6, eval).
 
-    Steps were chosen for the time bound: the same run with 1000 teacher steps took 17.5 min. The transformations
+    Steps were chosen for the time bound (15 minutes): each stage's steps are what the 4-level network trains in the
+    minutes the 6-level one took for 600 teacher and 1000 student steps. The transformations
     are the paper's kinds (DESIGN §1) with values of ours (the paper gives none); stronger ones (superpixel noise always on, twice-larger superpixels, 48×72 crops,
     lr 1e-3) were tried on a validation split (``synthetic?split=train&seed=99``, never the held-out test split)
     and changed the student's EPE-occ by under 1 %, so the defaults stay.
@@ -478,15 +485,20 @@ def _preset_demo() -> dict:
     return {
         "train_data": ["synthetic?split=train&n=200&size=64x96"],
         "eval_data": ["synthetic?split=test&n=40&size=64x96"],
-        "model": {"width": 0.5},
-        # the ensemble is the last 5 checkpoints of each teacher: every 20 steps they span the last 13 % of a
-        # 600-step schedule (the paper's, near convergence, span a few %); every 50, a third of it, still improving
-        # (validation split: ensemble EPE 2.451 -> 2.365, student 2.400 -> 2.332 with 20)
-        "teacher": {"steps": 600, "batch_size": 4, "crop": [64, 96], "ckpt_every": 20, "log_every": 10,
-                    "warmup_fraction": 0.4, "optim": {"lr": 5e-4}},
+        # 4 pyramid levels (1/16 .. 1/4; ±64 px of search, the frames move ~3 px): a step costs 0.71× the 6-level
+        # one (no padding of 96 columns to 128), so the same minutes buy 800 teacher and 1500 student steps
+        # (docs/results.md, "Learning per CPU-minute")
+        "model": {"width": 0.5, "levels": 4},
+        # the ensemble is the last 5 checkpoints of each teacher: every 20 steps they span the last 10 % of the
+        # 800-step schedule. The losses on 4 levels are what gets a teacher off zero flow within these steps
+        # (full-resolution-only teachers of some seeds stay at zero flow; "Learning per CPU-minute")
+        "teacher": {"steps": 800, "batch_size": 4, "crop": [64, 96], "ckpt_every": 20, "log_every": 10,
+                    "warmup_fraction": 0.4, "optim": {"lr": 5e-4}, "level_weights": [1.0, 0.5, 0.25, 0.125]},
         "labels": {"shard_size": 25},
-        "student": {"steps": 1000, "batch_size": 4, "crop": [56, 80], "ckpt_every": 50, "log_every": 10,
-                    "num_cpus": 2.0, "optim": {"lr": 5e-4}},
+        # one cycle peaking at 2e-3 learns faster than a constant 5e-4 (the supervised bound: 2.27 -> 2.17 in the
+        # same minutes) and ends annealed
+        "student": {"steps": 1500, "batch_size": 4, "crop": [56, 80], "ckpt_every": 50, "log_every": 10,
+                    "num_cpus": 2.0, "optim": {"lr": 2e-3, "schedule": "one_cycle"}},
     }
 
 
@@ -688,6 +700,9 @@ def validate(cfg: Config) -> Config:
     _check(cfg.model.arch in ARCHS, "model.arch", cfg.model.arch, f"one of {', '.join(ARCHS)}")
     _check(0 < cfg.model.width <= 16 and math.isfinite(cfg.model.width), "model.width", cfg.model.width,
            "a channel multiplier in (0, 16], e.g. 0.25, 0.5 or 1.0")
+    _check(cfg.model.levels in range(3, 7), "model.levels", cfg.model.levels, "3, 4, 5 or 6 (the paper's)")
+    _check(cfg.model.levels == 6 or cfg.model.arch == "irr_pwc", "model.levels", cfg.model.levels,
+           f"6 for model.arch {cfg.model.arch!r} (fewer levels are an irr_pwc option)")
     for name in ("teacher", "student", "finetune"):
         stage: StageConfig = getattr(cfg, name)
         _check(stage.steps >= 1, f"{name}.steps", stage.steps, "at least 1")
@@ -931,6 +946,7 @@ _HASHED_UNLESS_DEFAULT[("student", "level_weights")] = [1.0]
 #: the order students were trained in before the shuffle window existed (shard after shard): hashed unless that
 _HASHED_UNLESS_DEFAULT[("student", "shuffle_shards")] = 1
 _HASHED_UNLESS_DEFAULT[("teacher", "members")] = "last"
+_HASHED_UNLESS_DEFAULT[("model", "levels")] = 6
 
 
 #: keys hashed as they train (``level_weights_key``: trailing zero weights dropped), so a value that trains the same

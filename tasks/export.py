@@ -29,7 +29,15 @@ from torch.export import Dim
 
 from .errors import ConfigError
 from .infer import EXPORTED_FILES, read_model
-from .io.modelfile import MODEL_FILE, MODEL_FORMAT, check_model_record, model_record, save_model_file, weights_sha256
+from .io.modelfile import (
+    DEFAULT_LEVELS,
+    MODEL_FILE,
+    MODEL_FORMAT,
+    check_model_record,
+    model_record,
+    save_model_file,
+    weights_sha256,
+)
 from .io.storage import locate
 from .runtime import normalize_images
 
@@ -54,7 +62,7 @@ def export_checkpoint(source: str | os.PathLike, dest: str | os.PathLike, *, alp
     origin.setdefault("path", info["source"]["file"])  # a model.pt exported again keeps its checkpoint's path
     return save_model_file(dest, model_record(state_dict, arch=info["arch"], width=info["width"],
                                               input_norm=info["input_norm"], alpha1=alpha1, alpha2=alpha2,
-                                              source=origin))
+                                              source=origin, levels=info.get("levels", DEFAULT_LEVELS)))
 
 
 class _ForwardFlow(torch.nn.Module):

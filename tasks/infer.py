@@ -22,7 +22,7 @@ from ..models import build_model
 from .data.sample import FlowSample
 from .errors import CheckpointError, InputError
 from .io import checkpoint as ckpt
-from .io.modelfile import MODEL_FILE, MODEL_FORMAT, check_model_record
+from .io.modelfile import MODEL_FILE, MODEL_FORMAT, check_model_record, network_options
 from .io.storage import RunFS, StorageNotFoundError, locate
 from .method.occlusion import fb_occlusion
 from .runtime import choose_device, normalize_images, predict_pair
@@ -46,7 +46,7 @@ def build_network(state_dict: dict, extra: dict, *, path, device: torch.device) 
         raise CheckpointError(f"checkpoint {path} does not say which network it holds (no 'arch'/'width' in its "
                               f"metadata); it was not written by distillflow")
     try:
-        model = build_model(str(arch), width=float(width))
+        model = build_model(str(arch), width=float(width), **network_options(extra))
     except (ValueError, TypeError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {path} names a network this package cannot build (arch {arch!r}, width "
                               f"{width!r}: {exc}); it was written by another version or program, or edited") from None
@@ -121,6 +121,7 @@ def read_model(source: str | os.PathLike) -> tuple[dict, dict]:
         record = check_model_record(state, location)
         ckpt.check_finite(record["model"], location)
         info = {key: record[key] for key in ("arch", "width", "input_norm")}
+        info.update(network_options(record))
         info.update(alpha1=record.get("alpha1", 0.01), alpha2=record.get("alpha2", 0.5),
                     source=dict(record.get("source") or {}, file=location))
         return record["model"], info
@@ -134,7 +135,7 @@ def read_model(source: str | os.PathLike) -> tuple[dict, dict]:
     ckpt.check_finite(state["model"], location)
     extra = dict(state["extra"] or {})
     info = {"arch": extra.get("arch"), "width": extra.get("width"), "input_norm": extra.get("input_norm", "unit"),
-            "alpha1": 0.01, "alpha2": 0.5,
+            **network_options(extra), "alpha1": 0.01, "alpha2": 0.5,
             "source": {"file": location, "step": int(state["step"]), "stage": extra.get("stage"),
                        "config_hash": extra.get("config_hash")}}
     return state["model"], info

@@ -15,6 +15,7 @@ from .config import Config
 from .data.datasets import check_dataset, parse_spec
 from .errors import CheckpointError, ConfigError, DataError
 from .io import checkpoint as ckpt
+from .io.modelfile import network_options
 
 
 def preflight(cfg: Config, command: str, *, run_root: str | None = None) -> None:
@@ -37,7 +38,7 @@ def check_model(cfg: Config) -> None:
         raise ConfigError(f"config value model.arch = {cfg.model.arch!r} is not a network of this package: choose "
                           f"one of {', '.join(ARCHS)} (e.g. --set model.arch=irr_pwc)")
     try:
-        build_model(cfg.model.arch, width=cfg.model.width)
+        build_model(cfg.model.arch, width=cfg.model.width, **network_options({"levels": cfg.model.levels}))
     except (ValueError, RuntimeError) as exc:
         raise ConfigError(f"config value model.width = {cfg.model.width!r} does not build {cfg.model.arch} "
                           f"({exc}); use a width multiplier such as 0.25, 0.5 or 1.0") from None
@@ -67,11 +68,11 @@ def _check_one_init(cfg: Config, source: str | None) -> None:
     if not source or not ckpt.verify_checkpoint(source):
         return
     state_dict, extra = ckpt.load_model_weights(source)
-    model = build_model(cfg.model.arch, width=cfg.model.width)
+    model = build_model(cfg.model.arch, width=cfg.model.width, **network_options({"levels": cfg.model.levels}))
     try:
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError:
-        held = ", ".join(f"{k} {extra[k]}" for k in ("arch", "width") if k in extra) or "another network"
+        held = ", ".join(f"{k} {extra[k]}" for k in ("arch", "width", "levels") if k in extra) or "another network"
         raise CheckpointError(f"teacher.init_checkpoint = {source} holds {held}, which does not fit this config's "
                               f"model ({cfg.model.arch}, width {cfg.model.width}): set model.arch / model.width to "
                               f"the checkpoint's, or give a checkpoint of this model") from None

@@ -21,7 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 #: every measure each section must report (the targeted ones are {"value", "target", "meets_target"} records)
 EXPECTED = {
     "train_step": ["peak_matmul_gflops", "peak_conv2d_gflops", "peak_gflops", "fraction_of_peak", "step_ms_fp32",
-                   "step_ms_bf16", "bf16_vs_fp32", "bf16_loss_rel_diff"],
+                   "step_ms_bf16", "bf16_vs_fp32", "bf16_loss_rel_diff", "demo_step_ms_levels6", "demo_step_ms_levels4",
+                   "levels4_vs_6"],
     "inference": [],
     "cost_volume": ["fast_ms", "loop_ms", "speedup", "speedup_fwd_bwd", "max_abs_diff", "grad_max_abs_diff"],
     "labeling": ["pairs_per_s", "label_shard_s", "pure_model_s", "load_members_s", "overhead_vs_inference",

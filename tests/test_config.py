@@ -37,6 +37,7 @@ def test_file_then_overrides_take_precedence(tmp_path):
     ("labels.members_per_teacher=9", ["members_per_teacher", "teacher.keep"]),
     ("teacher.crop=[16, 16]", ["teacher.crop", "at least 32"]),
     ("model.width=true", ["model.width", "expected float"]),
+    ("model.levels=2", ["model.levels", "3, 4, 5 or 6"]),
     ("nonsense", ["key.path=value"]),
 ])
 def test_bad_values_name_the_key(override, words):

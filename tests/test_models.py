@@ -172,3 +172,26 @@ def test_flownet_flow_upsamplers_start_as_doubling_bilinear():
     assert up.shape == (1, 2, 10, 14)
     torch.testing.assert_close(up[0, 0, 1:-1, 1:-1], torch.full((8, 12), 1.4))
     torch.testing.assert_close(up[0, 1, 1:-1, 1:-1], torch.full((8, 12), -2.2))
+
+
+@pytest.mark.parametrize("levels", [3, 4, 5])
+def test_irr_pwc_with_fewer_levels_pads_to_its_coarsest_stride_and_counts_fewer_parameters(levels):
+    torch.manual_seed(0)
+    full = build_model("irr_pwc", width=SMALL)
+    model = build_model("irr_pwc", width=SMALL, levels=levels).eval()
+    assert model.multiple == 2 ** levels and model.hparams["levels"] == levels
+    assert count_parameters(model) < count_parameters(full)
+    x1, x2 = torch.rand(2, 3, 56, 80), torch.rand(2, 3, 56, 80)
+    with torch.no_grad():
+        out = model(x1, x2)
+    assert out[0].shape == (2, 2, 56, 80) and len(out) == 1 + levels - 1  # full, then 1/4 .. 1/2^levels
+    assert [f.shape[-2:] for f in out[1:]] == [torch.Size((-(-56 // 2 ** k), -(-80 // 2 ** k)))
+                                              for k in range(2, levels + 1)]
+    clone = build_model("irr_pwc", **model.hparams)  # the hparams rebuild the same network
+    clone.load_state_dict(model.state_dict())
+
+
+def test_irr_pwc_levels_outside_three_to_six_are_refused():
+    for bad in (2, 7):
+        with pytest.raises(ValueError, match="levels must be one of"):
+            build_model("irr_pwc", width=SMALL, levels=bad)

@@ -234,3 +234,19 @@ def test_every_report_carries_the_members_and_their_spread(tmp_path, monkeypatch
     assert f"{report['pairwise_epe']:.3f} ± {report['pairwise_epe_std']:.3f}" in row
     markdown = render_markdown(full)
     assert "## Ensemble members" in markdown and "t1: steps (lr) 5 (" in markdown
+
+
+def test_one_cycle_rises_linearly_then_falls_by_a_cosine_to_its_floor():
+    from distillflow.tasks.training.schedule import ONE_CYCLE, one_cycle_factor
+
+    steps = 1000
+    f = [one_cycle_factor(s, steps=steps) for s in range(steps)]
+    top = int(ONE_CYCLE["rise"] * steps)
+    assert f[0] == pytest.approx(1 / ONE_CYCLE["div"]) and f[top] == pytest.approx(1.0)
+    assert f[top // 2] == pytest.approx((1 / 25 + 1) / 2)  # linear: half-way up at half the rise
+    assert all(a < b for a, b in zip(f[:top], f[1:top + 1])) and all(a >= b for a, b in zip(f[top:], f[top + 1:]))
+    mid = top + (steps - 1 - top) // 2
+    assert f[mid] == pytest.approx(0.5, abs=2e-3)  # cosine: half-way down at half the fall
+    assert f[-1] == pytest.approx(1 / (ONE_CYCLE["div"] * ONE_CYCLE["final_div"]))
+    cfg = load_config(preset="demo", overrides=["teacher.optim.schedule=one_cycle"])
+    assert lr_factor(cfg.teacher.optim, steps=steps, step=top) == pytest.approx(1.0)

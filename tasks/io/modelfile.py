@@ -4,6 +4,8 @@
     {"format", "arch", "width", "input_norm", "alpha1", "alpha2", "distillflow_version", "torch_version",
      "source": {"path", "step", "stage", "config_hash"}, "sha256", "model": state_dict}
 
+plus ``levels`` for an irr_pwc of fewer pyramid levels than the paper's 6 (``model.levels``; absent = 6).
+
 ``sha256`` is :func:`weights_sha256` of ``model``: the file carries its own check, so it is loaded with no sidecar
 (a copied file whose tensors changed is refused)."""
 
@@ -23,6 +25,8 @@ MODEL_FORMAT = "distillflow-model-1"
 #: the name of the weights-only model file a stage leaves in its folder when it finishes
 MODEL_FILE = "model.pt"
 _REQUIRED = ("format", "arch", "width", "input_norm", "sha256", "model")
+#: the pyramid levels of a network whose file does not say (the paper's IRR-PWC)
+DEFAULT_LEVELS = 6
 
 
 def weights_sha256(state_dict: dict) -> str:
@@ -38,14 +42,21 @@ def weights_sha256(state_dict: dict) -> str:
     return h.hexdigest()
 
 
+def network_options(meta: dict) -> dict:
+    """The keyword options beyond arch and width that rebuild the network a checkpoint's ``extra`` or a model
+    file's record describes: ``levels`` when it is not the paper's 6 (files without it hold 6-level networks)."""
+    levels = int(meta.get("levels") or DEFAULT_LEVELS)
+    return {} if levels == DEFAULT_LEVELS else {"levels": levels}
+
+
 def model_record(state_dict: dict, *, arch: str, width: float, input_norm: str, alpha1: float = 0.01,
-                 alpha2: float = 0.5, source: dict | None = None) -> dict:
+                 alpha2: float = 0.5, source: dict | None = None, levels: int = DEFAULT_LEVELS) -> dict:
     """The dict stored in a ``model.pt``: the weights (on the CPU), their convention and their hash."""
     weights = {k: v.detach().to("cpu").clone() for k, v in state_dict.items()}
     return {"format": MODEL_FORMAT, "arch": str(arch), "width": float(width), "input_norm": str(input_norm),
             "alpha1": float(alpha1), "alpha2": float(alpha2), "distillflow_version": __version__,
             "torch_version": str(torch.__version__), "source": dict(source or {}),
-            "sha256": weights_sha256(weights), "model": weights}
+            "sha256": weights_sha256(weights), "model": weights, **network_options({"levels": levels})}
 
 
 def save_model_file(dest: str | os.PathLike, record: dict) -> str:

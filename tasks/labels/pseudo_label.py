@@ -18,6 +18,7 @@ from ..data.sample import FlowSample
 from ..errors import CheckpointError
 from ..infer import as_frames, flows_as_numpy, load_flow_model, load_model, to_tensor
 from ..io import checkpoint as ckpt
+from ..io.modelfile import network_options
 from ..method.occlusion import fb_occlusion
 from ..runtime import predict_pair
 
@@ -33,7 +34,7 @@ def _load_member(path: str | Path, *, device: torch.device) -> tuple[torch.nn.Mo
     if arch is None or width is None:
         return load_flow_model(path, device=device)  # raises the CheckpointError naming the file
     with torch.device("meta"):
-        model = build_model(arch, width=float(width))
+        model = build_model(arch, width=float(width), **network_options(extra))
     try:
         model.load_state_dict(state_dict, assign=True)
     except RuntimeError as exc:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..config import OptimConfig, StageConfig
@@ -29,6 +31,24 @@ def pwcnet_plus_factor(step: int, *, steps: int) -> float:
     return src["peaks"][cycle] * 0.5 ** halvings
 
 
+#: the one-cycle policy (Smith & Topin 2019) as torch.optim.lr_scheduler.OneCycleLR defaults it: the share of the
+#: steps that rise, the start (lr / div) and the end (lr / div / final_div)
+ONE_CYCLE = {"rise": 0.3, "div": 25.0, "final_div": 1e4}
+
+
+def one_cycle_factor(step: int, *, steps: int) -> float:
+    """The lr factor of ``step`` (0-based) under :data:`ONE_CYCLE`: a linear rise from 1/div to 1 over the first
+    ``rise`` of the steps, then a cosine fall to 1/(div·final_div) at the last step."""
+    src = ONE_CYCLE
+    start, end = 1.0 / src["div"], 1.0 / (src["div"] * src["final_div"])
+    top = max(1, round(src["rise"] * steps))  # the step at the peak
+    if step < top:
+        return start + (1.0 - start) * step / top
+    fall = max(1, steps - 1 - top)
+    t = min(1.0, (step - top) / fall)
+    return end + (1.0 - end) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
 def warmup_steps(stage: StageConfig) -> int:
     """The steps of a stage's warm-up: the teacher's all-pixel phase (TeacherConfig.warmup_steps); 0 for a stage
     without one (student, fine-tuning)."""
@@ -48,6 +68,8 @@ def lr_factor(optim: OptimConfig, *, steps: int, step: int, warmup: int = 0) -> 
         if step < warmup:
             return 1.0
         return pwcnet_plus_factor(step - warmup, steps=steps - warmup)
+    if optim.schedule == "one_cycle":
+        return one_cycle_factor(step, steps=steps)
     if optim.schedule == "step":  # DDFlow's code: tf.train.exponential_decay(..., staircase=True)
         return optim.cycle_decay ** (step // optim.cycle_steps)
     # 'disrupted': an exponential decay to cycle_decay inside each cycle, restarted at lr

@@ -33,6 +33,7 @@ from ..data.transforms import (
 )
 from ..errors import ConfigError, DataError
 from ..io.checkpoint import checkpoint_fingerprint, load_model_weights
+from ..io.modelfile import DEFAULT_LEVELS, network_options
 from ..io.storage import locate
 from ..labels.shards import FrameReader, read_shard, shard_rows
 from ..method import losses
@@ -161,19 +162,21 @@ def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None, index: in
 def load_init_weights(cfg: Config, path: str | Path) -> dict:
     """The model weights of a verified checkpoint to start a stage from; its network must be the config's."""
     state, extra = load_model_weights(path)
-    want = (cfg.model.arch, float(cfg.model.width))
-    got = (extra.get("arch", want[0]), float(extra.get("width", want[1])))
+    want = (cfg.model.arch, float(cfg.model.width), cfg.model.levels)
+    got = (extra.get("arch", want[0]), float(extra.get("width", want[1])),
+           network_options(extra).get("levels", DEFAULT_LEVELS))
     if got != want:
-        raise ConfigError(f"checkpoint {path} holds a {got[0]} of width {got[1]:g}, this config trains a {want[0]} "
-                          f"of width {want[1]:g}; set model.arch / model.width to the checkpoint's, or start from "
-                          f"another checkpoint")
+        raise ConfigError(f"checkpoint {path} holds a {got[0]} of width {got[1]:g} with {got[2]} pyramid levels, "
+                          f"this config trains a {want[0]} of width {want[1]:g} with {want[2]}; set model.arch / "
+                          f"model.width / model.levels to the checkpoint's, or start from another checkpoint")
     return state
 
 
 def model_extra(cfg: Config) -> dict:
     """What every checkpoint of a stage says about its network: arch, width and the fw-bw check's α1, α2 (its
     model.pt keeps them, so a shipped model's confidence mask is the run's)."""
-    return {"arch": cfg.model.arch, "width": cfg.model.width, "alpha1": cfg.alpha1, "alpha2": cfg.alpha2}
+    return {"arch": cfg.model.arch, "width": cfg.model.width, **network_options({"levels": cfg.model.levels}),
+            "alpha1": cfg.alpha1, "alpha2": cfg.alpha2}
 
 
 def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | Path | None = None,

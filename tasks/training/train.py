@@ -27,7 +27,7 @@ from ..data.batching import DeviceFeed, batch_loader, default_loader_workers
 from ..errors import CheckpointError, NumericalError
 from ..io import checkpoint as ckpt
 from ..io.io_atomic import is_temp_name
-from ..io.modelfile import MODEL_FILE, model_record, save_model_file
+from ..io.modelfile import DEFAULT_LEVELS, MODEL_FILE, model_record, network_options, save_model_file
 from ..io.storage import RunFS, StorageNotFoundError, split_location
 from ..runtime import AutocastForward, autocast_dtype, cpu_name
 from .curves import CurveOptions, StageCurves
@@ -523,7 +523,7 @@ def write_stage_model(fs, model: torch.nn.Module, extra: dict, *, checkpoint: st
         return None
     record = model_record(model.state_dict(), arch=extra["arch"], width=extra["width"],
                           input_norm=extra["input_norm"], alpha1=extra.get("alpha1", 0.01),
-                          alpha2=extra.get("alpha2", 0.5),
+                          alpha2=extra.get("alpha2", 0.5), levels=extra.get("levels", DEFAULT_LEVELS),
                           source={"path": checkpoint, "step": step, "stage": extra.get("stage"),
                                   "config_hash": extra.get("config_hash")})
     return save_model_file(fs.join(MODEL_FILE), record)
@@ -536,7 +536,7 @@ def _host(value: torch.Tensor | None) -> float | None:
 
 def build_stage_model(cfg: Config) -> torch.nn.Module:
     """The network of the config, seeded by ``cfg.seed`` for a reproducible init."""
-    return build_model(cfg.model.arch, width=cfg.model.width)
+    return build_model(cfg.model.arch, width=cfg.model.width, **network_options({"levels": cfg.model.levels}))
 
 
 def seed_everything(seed: int) -> None:
