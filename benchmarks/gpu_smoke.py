@@ -64,7 +64,7 @@ from ..tasks.method.losses import census_loss, census_transform
 from ..tasks.runtime import AutocastForward, autocast_dtype, predict_pair
 from ..tasks.training.curves import METRICS_FILE
 from ..tasks.training.stages import StudentObjective, TeacherObjective, open_training_data, train_teacher
-from ..tasks.training.train import Replicas, make_optimizer
+from ..tasks.training.train import Replicas, build_stage_model, make_optimizer
 from .flops import model_flops
 from .harness import demo_config, device_info, log, median, synchronize, synthetic_spec
 from .inference import synthetic_pair
@@ -539,7 +539,7 @@ def check_checkpoint(sizes: SmokeSizes, *, device: torch.device, workdir: Path) 
     state = ckpt.load_checkpoint(whole.checkpoints[-1])
     devices = {}
     for where in ("cpu", device.type):
-        model = build_model("irr_pwc", width=sizes.small_width).to(where)
+        model = build_stage_model(cfg).to(where)
         optimizer = make_optimizer(model, cfg.teacher.optim)
         ckpt.apply_checkpoint(state, model=model, optimizer=optimizer, restore_rng=False)
         devices[where] = sorted(_optimizer_devices(optimizer))

@@ -15,6 +15,7 @@ from ..tasks.config import to_dict
 from ..tasks.data.datasets import open_dataset
 from ..tasks.infer import to_tensor
 from ..tasks.io.checkpoint import checkpoint_fingerprint, load_counts, save_checkpoint
+from ..tasks.io.modelfile import DEFAULT_LEVELS, network_options
 from ..tasks.labels.labeling import ShardLabeller, pairs_per_batch, plan_shards, shard_metadata
 from ..tasks.labels.pseudo_label import forget_reused_members, label_samples, load_members
 from ..tasks.labels.shards import flow_spread, tensor_values, write_shard
@@ -25,16 +26,20 @@ from .harness import BenchSettings, demo_config, interleave, log, median, synthe
 # labeling: the ensemble labelling of one shard against the bare forward passes of its members
 
 def make_checkpoints(folder: str | Path, *, teachers: int, members_per_teacher: int, width: float,
-                     arch: str = "irr_pwc", seed: int = 0) -> list[str]:
-    """Save ``teachers × members_per_teacher`` freshly built networks as real checkpoints (t<i>/ckpt-<k>.pt)."""
+                     arch: str = "irr_pwc", seed: int = 0, levels: int | None = None) -> list[str]:
+    """Save ``teachers × members_per_teacher`` freshly built networks as real checkpoints (t<i>/ckpt-<k>.pt);
+    ``levels``: the irr_pwc's pyramid levels (default: the demo preset's, so a demo config can start from them)."""
+    if levels is None:
+        levels = demo_config([]).model.levels if arch == "irr_pwc" else DEFAULT_LEVELS
+    options = network_options({"levels": levels})
     paths = []
     for t in range(teachers):
         for k in range(members_per_teacher):
             torch.manual_seed(seed + 1000 * t + k)
-            model = build_model(arch, width=width)
+            model = build_model(arch, width=width, **options)
             optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-            extra = {"arch": arch, "width": width, "input_norm": "unit", "stage": "teacher", "teacher": t,
-                     "step": k + 1}
+            extra = {"arch": arch, "width": width, **options, "input_norm": "unit", "stage": "teacher",
+                     "teacher": t, "step": k + 1}
             paths.append(save_checkpoint(Path(folder) / f"t{t}", k + 1, model=model, optimizer=optimizer,
                                          extra=extra, keep=members_per_teacher))
     return [str(p) for p in paths]

@@ -8,8 +8,9 @@ evaluation split; validation time is taken out of the wall time:
   ``tasks.training.stages.train_teacher`` as the pipeline calls it;
 - ``supervised``: the same network trained on the *exact* flow of every pixel (occluded ones included) with the
   robust loss ψ of the student and fine-tuning (``SupervisedObjective``): the bound of what any label can teach in
-  that budget. Its stage is the config's ``finetune`` section, set by default to the student's budget (1000 steps,
-  batch 4, 56×80 crops, lr 5e-4); ``--set finetune.KEY=VALUE`` changes it.
+  that budget. Its stage is the config's ``finetune`` section, set by default to the student's budget as the
+  6-level demo had it (1000 steps, batch 4, 56×80 crops, lr 5e-4: the minutes in which the 4-level network trains
+  about 1500); ``--set finetune.KEY=VALUE`` changes it.
 
 ``--set`` takes the config overrides of ``distillflow run`` (one change per row of a table). Output: one JSON per
 call with each seed's curve (step, train_s, epe_all / noc / occ) and the mean and spread over seeds at the end.

@@ -208,8 +208,8 @@ class TeacherConfig(StageConfig):
     #: stage): the demo preset's teacher recipe on pretrain_data. auto = on when the training data are real frames
     #: (any non-synthetic SPEC) and no init_checkpoint is given; on; off (a seeded random init)
     pretrain: str = "auto"
-    #: steps of that pre-training (the demo's teacher t0 was made by 600)
-    pretrain_steps: int = 600
+    #: steps of that pre-training (the demo's teacher t0 is made by 800)
+    pretrain_steps: int = 800
     #: the synthetic dataset SPEC of the pre-training
     pretrain_data: str = "synthetic?split=train&n=200&size=64x96"
     #: which checkpoints are the teacher's labels.members_per_teacher ensemble members: last (its last ones, every

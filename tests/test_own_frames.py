@@ -62,7 +62,7 @@ def test_the_pretraining_is_the_demo_teacher_recipe():
     pre = pretrain_config(load_config(preset="demo", overrides=["train_data=['frames:/x']"]))
     # the same stage hash as the demo's teachers: the pre-training of a demo run on frames is the demo's t0
     assert teacher_stage_hash(pre) == teacher_stage_hash(demo)
-    assert (pre.teacher.steps, pre.teacher.crop, pre.train_data) == (600, [64, 96], [demo.teacher.pretrain_data])
+    assert (pre.teacher.steps, pre.teacher.crop, pre.train_data) == (800, [64, 96], [demo.teacher.pretrain_data])
 
 
 def test_real_frames_turn_the_pretraining_on_and_the_crops_relative(tmp_path):
