@@ -34,10 +34,8 @@ import torch
 
 from ..tasks.config import load_config
 from ..tasks.io.storage import RunFS
-from ..tasks.runtime import choose_device
-from ..tasks.training.curves import CurveOptions, read_metrics
-from ..tasks.training.stages import SupervisedObjective, model_extra, open_training_data, train_teacher
-from ..tasks.training.train import build_stage_model, seed_everything, train
+from ..tasks.training.curves import read_metrics
+from ..tasks.training.stages import train_finetune, train_teacher
 
 #: the student's budget, the default stage of the supervised bound
 SUPERVISED_DEFAULTS = ("finetune.steps=1000", "finetune.batch_size=4", "finetune.crop=[56, 80]",
@@ -52,7 +50,10 @@ def config_of(mode: str, seed: int, overrides: list[str], eval_every: int):
     base = list(SUPERVISED_DEFAULTS) if mode == "supervised" else ["teacher.ckpt_every=100000"]
     sets = base + list(overrides) + [f"seed={seed}", f"logging.eval_every={eval_every}", f"logging.val_data={VAL_SPEC}",
                                      "device=cpu"]
-    return load_config(preset="demo", overrides=sets)
+    cfg = load_config(preset="demo", overrides=sets)
+    if mode == "supervised":  # the bound learns from the exact flow of the teachers' own training pairs
+        cfg = load_config(preset="demo", overrides=sets + ["finetune.data=" + json.dumps(cfg.train_data)])
+    return cfg
 
 
 def train_one(mode: str, seed: int, overrides: list[str], *, eval_every: int, threads: int, out_dir: Path) -> dict:
@@ -62,14 +63,8 @@ def train_one(mode: str, seed: int, overrides: list[str], *, eval_every: int, th
     t0 = time.time()
     if mode == "teacher":
         result = train_teacher(cfg, 0, out_dir)
-    else:
-        stage_seed = cfg.seed * 1000 + 600
-        seed_everything(stage_seed)
-        model = build_stage_model(cfg)
-        objective = SupervisedObjective(cfg.finetune, open_training_data(cfg.train_data), seed=stage_seed)
-        result = train(objective, model, cfg.finetune, out_dir=out_dir, seed=stage_seed,
-                       device=choose_device(cfg.device), extra={**model_extra(cfg), "seed": stage_seed},
-                       curves=CurveOptions.of(cfg))
+    else:  # fine-tuning on the training data's exact flow, from the seeded random init
+        result = train_finetune(cfg, None, out_dir)
     lines = read_metrics(RunFS.open(str(out_dir)))
     curve, spent_val = [], 0.0
     for line in lines:

@@ -10,12 +10,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..models import ARCHS, build_model
+from ..models import ARCHS
 from .config import Config
 from .data.datasets import check_dataset, parse_spec
 from .errors import CheckpointError, ConfigError, DataError
 from .io import checkpoint as ckpt
-from .io.modelfile import network_options
+from .training.train import build_stage_model
 
 
 def preflight(cfg: Config, command: str, *, run_root: str | None = None) -> None:
@@ -38,7 +38,7 @@ def check_model(cfg: Config) -> None:
         raise ConfigError(f"config value model.arch = {cfg.model.arch!r} is not a network of this package: choose "
                           f"one of {', '.join(ARCHS)} (e.g. --set model.arch=irr_pwc)")
     try:
-        build_model(cfg.model.arch, width=cfg.model.width, **network_options({"levels": cfg.model.levels}))
+        build_stage_model(cfg)
     except (ValueError, RuntimeError) as exc:
         raise ConfigError(f"config value model.width = {cfg.model.width!r} does not build {cfg.model.arch} "
                           f"({exc}); use a width multiplier such as 0.25, 0.5 or 1.0") from None
@@ -68,7 +68,7 @@ def _check_one_init(cfg: Config, source: str | None) -> None:
     if not source or not ckpt.verify_checkpoint(source):
         return
     state_dict, extra = ckpt.load_model_weights(source)
-    model = build_model(cfg.model.arch, width=cfg.model.width, **network_options({"levels": cfg.model.levels}))
+    model = build_stage_model(cfg)
     try:
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError:

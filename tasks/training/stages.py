@@ -575,15 +575,17 @@ class SupervisedObjective:
         return sup, _scalars({"sup": sup})
 
 
-def train_finetune(cfg: Config, init_checkpoint: str | Path, out_dir: str | Path, *,
+def train_finetune(cfg: Config, init_checkpoint: str | Path | None, out_dir: str | Path, *,
                    self_annotated: Sequence[str | Path] | None = None, stage_hash: str | None = None,
                    on_progress: Callable[[Progress], None] | None = None, stop_after: int | None = None,
                    warn: Callable[[str], None] | None = None) -> TrainResult:
-    """Supervised fine-tuning on ``cfg.finetune.data`` (plus self-annotated shards for the semi-supervised stage)."""
+    """Supervised fine-tuning on ``cfg.finetune.data`` (plus self-annotated shards for the semi-supervised stage),
+    from ``init_checkpoint``'s weights, or from the seeded random init when it is None (a network trained on
+    ground truth alone, as benchmarks/learning.py's supervised bound)."""
     seed = cfg.seed * 1000 + (700 if self_annotated else 600)
     seed_everything(seed)
     model = build_stage_model(cfg)
-    init_state = load_init_weights(cfg, init_checkpoint)
+    init_state = load_init_weights(cfg, init_checkpoint) if init_checkpoint is not None else None
     stream = ShardStream(self_annotated, seed=seed, cache_mb=cfg.finetune.cache_mb) if self_annotated else None
     objective = SupervisedObjective(cfg.finetune, open_training_data(cfg.finetune.data), seed=seed,
                                     self_annotated=stream)
