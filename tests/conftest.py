@@ -1,6 +1,7 @@
 """Shared fixtures: one torch thread per test process, real data location, one session-scoped Ray, and a local
 S3 server (moto) for run directories on an object store; and the markers that cannot drift: ``ray`` on every test
-that uses the session Ray, ``slow`` on every test measured (tests/durations.json) to take SLOW_S or more."""
+that uses the session Ray, ``slow`` on every test measured (tests/durations.json) to take SLOW_S or more and on
+every test using the reference pipeline (``reference_run``, tests/reference_run.py)."""
 
 from __future__ import annotations
 
@@ -89,6 +90,11 @@ def measured_durations() -> dict:
     return {"tests": data.get("tests", {}), "setup": data.get("setup", {})}
 
 
+#: session fixtures that take SLOW_S or more to set up (the reference pipeline: ~40 s on 2 cores): every test using
+#: one runs in the slow part, so that only one part of README's test command pays it
+SLOW_SESSION_FIXTURES = {"reference_run"}
+
+
 def _shared_fixtures(item: pytest.Item) -> set[tuple[str, str]]:
     """(fixture name, where it is defined) of the class-, module- or package-scoped fixtures ``item`` uses (a
     session fixture is paid once whichever test comes first)."""
@@ -101,9 +107,9 @@ def _shared_fixtures(item: pytest.Item) -> set[tuple[str, str]]:
 
 @pytest.hookimpl(tryfirst=True)  # before pytest's own hook deselects by -m
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """``ray`` on every test that uses ``ray_session``; ``slow`` on every test measured at SLOW_S or more, and on
-    every test that shares a module fixture whose setup was measured that long (deselecting the first test of a
-    module would hand its fixture's cost to the next one)."""
+    """``ray`` on every test that uses ``ray_session``; ``slow`` on every test measured at SLOW_S or more, on every
+    test that shares a module fixture whose setup was measured that long (deselecting the first test of a module
+    would hand its fixture's cost to the next one), and on every test using a SLOW_SESSION_FIXTURES fixture."""
     measured = measured_durations()
     heavy = set()
     for item in items:
@@ -112,7 +118,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "ray_session" in item.fixturenames:
             item.add_marker(pytest.mark.ray)
-        if measured["tests"].get(item.nodeid, 0.0) >= SLOW_S or _shared_fixtures(item) & heavy:
+        if (measured["tests"].get(item.nodeid, 0.0) >= SLOW_S or _shared_fixtures(item) & heavy
+                or SLOW_SESSION_FIXTURES & set(item.fixturenames)):
             item.add_marker(pytest.mark.slow)
 
 
@@ -127,6 +134,15 @@ def ray_session():
     yield ray
     ray.shutdown()
 
+
+
+@pytest.fixture(scope="session")
+def reference_run(ray_session, tmp_path_factory):
+    """The suite's one uninterrupted reference pipeline (tests/reference_run.py), run once per test session: its
+    folder (``.root``) and config (``.cfg``). Tests read it or copy it; none writes into it."""
+    from tests.reference_run import run_reference
+
+    return run_reference(tmp_path_factory.mktemp("reference") / "run")
 
 
 #: the moto server of this test session (started before the first test, see pytest_collection_finish)

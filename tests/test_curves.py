@@ -18,6 +18,7 @@ from distillflow.orchestrator.report import render_markdown
 from distillflow.orchestrator.rundir import RunDirectory
 from distillflow.tasks.config import config_hash, load_config
 from distillflow.tasks.errors import ConfigError
+from distillflow.tasks.infer import FlowModel
 from distillflow.tasks.io import checkpoint as ckpt
 from distillflow.tasks.io.storage import RunFS
 from distillflow.tasks.training import curves
@@ -207,13 +208,28 @@ def test_validation_restores_every_rng_and_the_training_mode():
 
     model = _Noisy().train()
     validate = curves.Validator(VAL.split("=", 1)[1], info={"arch": "irr_pwc", "width": 0.25}, alpha1=0.01,
-                                alpha2=0.5)
+                                alpha2=0.5, predictor=FlowModel)
     before = (torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate())
     result = validate(model, step=1)
     assert np.isfinite(result["val_epe_all"])
     assert torch.equal(before[0], torch.get_rng_state()) and np.array_equal(before[1], np.random.get_state()[1])
     assert before[2] == random.getstate()
     assert all(m.training for m in model.modules())  # FlowModel put it in eval mode; train mode is back
+
+
+def test_validation_predicts_with_the_predictor_it_is_given():
+    """The curves know no inference API: the Validator evaluates whatever predictor it is handed (here zero flow,
+    whose EPE is the mean length of the ground truth) and refuses to start without one."""
+    from distillflow.tasks.data.datasets import open_dataset
+
+    spec = VAL.split("=", 1)[1]
+    zero = lambda network, *, info, alpha1, alpha2: (lambda s: {"flow": np.zeros((s.height, s.width, 2), np.float32)})
+    result = curves.Validator(spec, info={}, alpha1=0.01, alpha2=0.5, predictor=zero)(_Noisy(), step=1)
+    lengths = [np.linalg.norm(s.flow, axis=-1)[np.ones(s.flow.shape[:2], bool) if s.valid is None else s.valid > 0]
+               .mean() for s in open_dataset(spec)]
+    assert result["val_epe_all"] == pytest.approx(float(np.mean(lengths)), rel=1e-5)
+    with pytest.raises(TypeError, match="predictor"):
+        curves.Validator(spec, info={}, alpha1=0.01, alpha2=0.5, predictor=None)
 
 
 def test_every_replica_reports_its_lines_and_only_the_writer_keeps_the_file(tmp_path):

@@ -1,5 +1,6 @@
-"""Exported programs that ship: a .pt2 for any batch and any size that is a multiple of 64, an ONNX graph run by
-onnxruntime, both agreeing with the checkpoint; an exported file handed to --checkpoint says what it is."""
+"""Exported programs that ship: a .pt2 for any batch and any size that is a multiple of the network's stride (64
+at the paper's 6 levels, 16 at 4), an ONNX graph run by onnxruntime, both agreeing with the checkpoint; an exported
+file handed to --checkpoint says what it is."""
 
 from __future__ import annotations
 
@@ -19,10 +20,11 @@ from distillflow.tasks.io import checkpoint as ckpt
 SIZES = ((1, 128, 128), (3, 192, 256))
 
 
-def lively_checkpoint(folder: Path, *, seed: int = 0) -> str:
-    """A checkpoint of a small IRR-PWC whose flow heads are not near zero, so its flows are pixels, not 1e-5."""
+def lively_checkpoint(folder: Path, *, seed: int = 0, levels: int = 6) -> str:
+    """A checkpoint of a small IRR-PWC of ``levels`` pyramid levels whose flow heads are not near zero, so its flows
+    are pixels, not 1e-5."""
     torch.manual_seed(seed)
-    net = build_model("irr_pwc", width=0.25)
+    net = build_model("irr_pwc", width=0.25, levels=levels)
     with torch.no_grad():
         for module in net.modules():
             if getattr(module, "is_flow_head", False):
@@ -30,7 +32,8 @@ def lively_checkpoint(folder: Path, *, seed: int = 0) -> str:
     opt = torch.optim.Adam(net.parameters())
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
     return str(ckpt.save_checkpoint(folder, 5, model=net, optimizer=opt, scheduler=sched,
-                                    extra={"arch": "irr_pwc", "width": 0.25, "input_norm": "unit", "stage": "student"}))
+                                    extra={"arch": "irr_pwc", "width": 0.25, "input_norm": "unit", "stage": "student",
+                                           **({} if levels == 6 else {"levels": levels})}))
 
 
 def frames(batch: int, h: int, w: int, *, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -43,7 +46,9 @@ def frames(batch: int, h: int, w: int, *, seed: int = 1) -> tuple[torch.Tensor, 
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory) -> str:
-    return lively_checkpoint(tmp_path_factory.mktemp("export") / "student")
+    """A 4-level network (the demo's depth): its programs take sizes that are multiples of 16, and it traces and
+    exports in about half the 6-level network's time (ONNX: 97 s against 167 s on 2 cores)."""
+    return lively_checkpoint(tmp_path_factory.mktemp("export") / "student", levels=4)
 
 
 def reference(source: str, img1: torch.Tensor, img2: torch.Tensor) -> np.ndarray:
@@ -57,14 +62,14 @@ def reference(source: str, img1: torch.Tensor, img2: torch.Tensor) -> np.ndarray
 def test_pt2_program_takes_other_batches_and_sizes_and_gives_the_checkpoint_flow(tmp_path, source, capsys):
     program = tmp_path / "m.pt2"
     assert cli_main(["export", source, "-o", str(tmp_path / "m.pt"), "--program", str(program)]) == 0
-    assert "multiples of 64" in capsys.readouterr().out
+    assert "multiples of 16" in capsys.readouterr().out
     module = torch.export.load(str(program)).module()
     for batch, h, w in SIZES:
         img1, img2 = frames(batch, h, w)
         out = module(img1, img2).detach().numpy()
         assert out.shape == (batch, 2, h, w)
         np.testing.assert_allclose(out, reference(source, img1, img2), atol=1e-4)
-    with pytest.raises(Exception, match="Guard failed|size|constraint"):  # not a multiple of 64: refused, not wrong
+    with pytest.raises(Exception, match="Guard failed|size|constraint"):  # not a multiple of 16: refused, not wrong
         module(*frames(1, 100, 128))
 
 

@@ -1,8 +1,9 @@
 """Fault injection: killed actors, a killed driver, kills in the middle of atomic writes, corrupt checkpoints and
 shards, a full disk, NaN/Inf in training and in the ensemble's predictions.
 
-The Ray tests share the session Ray (2 CPUs) and one small uninterrupted reference run of the whole pipeline; every
-faulty run is compared with it: same final checkpoints (tensor for tensor), same shards (row for row).
+The Ray tests share the session Ray (2 CPUs) and the suite's one small uninterrupted reference run of the whole
+pipeline (tests/reference_run.py, shared with tests/test_pipeline.py); every faulty run is compared with it: same
+final checkpoints (tensor for tensor), same shards (row for row).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import subprocess
 import warnings
 from collections import Counter
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -43,27 +43,15 @@ from tests.ray_helpers import (
     subprocess_env,
     wait_for,
 )
+from tests.reference_run import OVERRIDES, SETS, reference_config
 
-#: the tiny preset made smaller still: 8 pairs of 48×64, 2 teachers × 10 steps, 4 two-pair shards, 24 student steps
-#: (steps are ~0.1 s here: enough of them that a kill lands mid-stage)
-OVERRIDES = [
-    "train_data=['synthetic?split=train&n=8&size=48x64']",
-    "eval_data=['synthetic?split=test&n=1&size=48x64']",
-    "teacher.steps=10", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=1",
-    "teacher.log_every=1",
-    "labels.shard_size=2", "labels.members_per_teacher=2",
-    "student.steps=24", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=1",
-    "student.log_every=1",
-    "device=cpu",  # the runs are compared bitwise: CUDA's atomics-based backward kernels are not deterministic
-]
 FINAL = ckpt.checkpoint_name(10)
 #: the driver as the CLI runs it; one labelling task at a time (not hashed: the same run) so a kill lands mid-stage
-CLI_RUN = ["run", "--preset", "tiny", "--no-progress", *[a for o in OVERRIDES for a in ("--set", o)],
-           "--set", "labels.max_in_flight=1"]
+CLI_RUN = ["run", "--preset", "tiny", "--no-progress", *SETS, "--set", "labels.max_in_flight=1"]
 
 
 def tiny_config() -> Config:
-    return load_config(preset="tiny", overrides=OVERRIDES)
+    return reference_config()
 
 
 def model_tensors(path) -> dict:
@@ -137,12 +125,10 @@ def run_pipeline_here(root: Path, cfg: Config | None = None) -> dict:
         torch.set_num_threads(1)  # the eval stage sets the driver's threads to ray.num_cpus
 
 
-@pytest.fixture(scope="module")
-def reference(ray_session, tmp_path_factory):
-    """One uninterrupted run of the whole pipeline: the ground truth of every fault test here."""
-    root = tmp_path_factory.mktemp("reference") / "run"
-    report = run_pipeline_here(root)
-    return SimpleNamespace(root=root, report=report, cfg=tiny_config())
+@pytest.fixture
+def reference(reference_run):
+    """The suite's uninterrupted reference run (tests/reference_run.py): the ground truth of every fault test here."""
+    return reference_run
 
 
 def copy_run(reference, dest: Path, *, parts=("teachers",)) -> Path:

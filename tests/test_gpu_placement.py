@@ -13,7 +13,7 @@ from distillflow.orchestrator.resources import check_cluster_resources, stage_re
 from distillflow.tasks.config import load_config
 from distillflow.tasks.errors import ConfigError
 from tests.ray_helpers import PYTHON, REPO, subprocess_env
-from tests.test_faults import OVERRIDES
+from tests.reference_run import OVERRIDES
 
 # the `ray` marker: tests/conftest.py adds it to every test that uses ray_session
 

@@ -98,10 +98,12 @@ def _cli(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout)
 
 
-#: a tiny run that cannot learn: one teacher whose learning rate is (practically) zero, every step logged
+#: a tiny run that cannot learn: one teacher whose learning rate is (practically) zero, every step logged (27 of
+#: its 30 steps in the warm-up: enough for the loss guard to judge), at batch 1 on 8 pairs
 FROZEN = ("--set", "teacher.count=1", "--set", "teacher.optim.lr=1e-12", "--set", "teacher.log_every=1",
           "--set", "teacher.warmup_fraction=0.9", "--set", "student.log_every=1", "--set", "student.steps=6",
-          "--set", "student.ckpt_every=3", "--set", "eval_data=['synthetic?split=test&n=2&size=64x96']")
+          "--set", "student.ckpt_every=3", "--set", "eval_data=['synthetic?split=test&n=2&size=64x96']",
+          "--set", "train_data=['synthetic?split=train&n=8&size=64x96']", "--set", "teacher.batch_size=1")
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ from distillflow.tasks.errors import ConfigError
 from distillflow.tasks.io import checkpoint as ckpt
 from distillflow.tasks.training.stages import train_teacher
 from distillflow.tasks.training.train import read_state
+from tests.reference_run import SETS, reference_config
 
 
 def _s3_objects(fs: pafs.FileSystem, prefix: str) -> list[str]:
@@ -30,14 +31,15 @@ def _s3_objects(fs: pafs.FileSystem, prefix: str) -> list[str]:
 def test_tiny_run_into_s3_and_rerun_recomputes_nothing(ray_session, s3_server):
     """`distillflow run --run-dir s3://bucket/run`: every artifact lands in the bucket (checkpoints, shards and
     manifest, report, pictures), a shard reads back with plain pyarrow from S3, and a rerun recomputes nothing."""
+    cfg = reference_config()  # the suite's reference run, here into a bucket
     bucket = s3_server("distillflow-run")
     uri = f"s3://{bucket}/tiny"
-    assert cli(["run", "--preset", "tiny", "--run-dir", uri, "--no-progress"]) == 0
+    assert cli(["run", "--preset", "tiny", "--run-dir", uri, "--no-progress", *SETS]) == 0
     s3 = pafs.FileSystem.from_uri(uri)[0]  # the endpoint from AWS_ENDPOINT_URL, as the run itself
     objects = _s3_objects(s3, f"{bucket}/tiny")
     for t in ("t0", "t1"):
         steps = [s for s, _ in ckpt.list_checkpoints(f"{uri}/teachers/{t}")]
-        assert len(steps) == 5 and steps[-1] == 30, objects
+        assert len(steps) == cfg.teacher.keep and steps[-1] == cfg.teacher.steps, objects
     shards = [o for o in objects if o.startswith("labels/part-") and o.endswith(".parquet")]
     assert len(shards) >= 4 and "labels/manifest.json" in objects
     assert {"config.yaml", "config.hash", "report.json", "report.md", "eval/cache.json"} <= set(objects)
@@ -55,7 +57,7 @@ def test_tiny_run_into_s3_and_rerun_recomputes_nothing(ray_session, s3_server):
     assert {"teacher0", "ensemble", "student"} <= {r["model"] for r in report["results"]}
     assert ckpt.list_checkpoints(f"{uri}/student")
 
-    assert cli(["run", "--preset", "tiny", "--run-dir", uri, "--no-progress"]) == 0
+    assert cli(["run", "--preset", "tiny", "--run-dir", uri, "--no-progress", *SETS]) == 0
     with s3.open_input_stream(f"{bucket}/tiny/report.json") as fh:
         again = json.loads(fh.readall())
     assert again["recomputed"] == [], again["recomputed"]

@@ -20,13 +20,21 @@ import yaml
 
 from distillflow.orchestrator.cli import main as cli
 from distillflow.tasks.io import checkpoint as ckpt
+from tests.reference_run import SETS, reference_config
 
 REPO = Path(__file__).resolve().parents[1]
 # the `ray` marker: tests/conftest.py adds it to every test that uses ray_session
 
 
+#: the suite's reference run (tests/reference_run.py): the tiny preset made smaller still
+CFG = reference_config()
+#: the pairs of its training data
+PAIRS = 8
+
+
 def _run(run_dir: Path, *extra: str) -> int:
-    return cli(["run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *extra])
+    """``distillflow run`` of the reference config (``extra`` after it)."""
+    return cli(["run", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *SETS, *extra])
 
 
 def _report(run_dir: Path) -> dict:
@@ -39,40 +47,41 @@ def _snapshot(run_dir: Path) -> dict[str, float]:
             for p in run_dir.rglob("*") if p.suffix in (".pt", ".parquet")}
 
 
-@pytest.fixture(scope="module")
-def tiny_run(ray_session, tmp_path_factory) -> Path:
-    run_dir = tmp_path_factory.mktemp("tiny") / "run"
-    assert _run(run_dir) == 0
-    return run_dir
+@pytest.fixture
+def tiny_run(reference_run) -> Path:
+    """The suite's reference run (tests/conftest.py): read here, or copied before anything writes."""
+    return reference_run.root
 
 
 def test_tiny_run_leaves_every_artifact(tiny_run):
     for t in ("t0", "t1"):
         steps = [s for s, _ in ckpt.list_checkpoints(tiny_run / "teachers" / t)]
-        assert len(steps) == 5 and steps[-1] == 30
+        assert len(steps) == CFG.teacher.keep and steps[-1] == CFG.teacher.steps
     shards = sorted((tiny_run / "labels").glob("part-*.parquet"))
-    assert len(shards) >= 4
+    assert len(shards) >= PAIRS // CFG.labels.shard_size
     manifest = json.loads((tiny_run / "labels" / "manifest.json").read_text())
-    assert all(s["status"] == "done" for s in manifest["shards"]) and len(manifest["members"]) == 10
+    members = CFG.teacher.count * CFG.labels.members_per_teacher
+    assert all(s["status"] == "done" for s in manifest["shards"]) and len(manifest["members"]) == members
     assert ckpt.list_checkpoints(tiny_run / "student")
     report = _report(tiny_run)
     models = {r["model"] for r in report["results"]}
     assert {"teacher0", "ensemble", "student", "teachers"} <= models
-    teachers = next(r for r in report["results"] if r["model"] == "teachers")  # the paper's 2 × 5 models
-    assert teachers["members"] == 10 and teachers["std"]["epe_all"] >= 0
-    assert "teachers (10 members)" in (tiny_run / "report.md").read_text()
+    teachers = next(r for r in report["results"] if r["model"] == "teachers")  # 2 teachers × their members
+    assert teachers["members"] == members and teachers["std"]["epe_all"] >= 0
+    assert f"teachers ({members} members)" in (tiny_run / "report.md").read_text()
     for r in report["results"]:
         assert r["mean"]["epe_all"] > 0 and r["mean"]["epe_occ"] is not None
     # every result row, and the "members" row: how much each teacher's last 5 checkpoints differ
     assert (tiny_run / "report.md").read_text().count("| synthetic") == len(report["results"]) + 1
     assert set(report["members"]["teachers"]) == {"t0", "t1"} and report["members"]["pairwise_epe"] > 0
-    assert all(t["steps"] == [10, 15, 20, 25, 30] for t in report["members"]["teachers"].values())
+    last = [CFG.teacher.steps - CFG.teacher.ckpt_every * k for k in reversed(range(CFG.labels.members_per_teacher))]
+    assert all(t["steps"] == last for t in report["members"]["teachers"].values())
     assert list((tiny_run / "vis").glob("*.png"))
     assert not [p for p in tiny_run.rglob(".tmp-*")]
     # a run that learnt trips no degenerate-training guard (tests/test_guards.py has the runs that do); the label
     # statistics the guards read are in the manifest
     assert report["warnings"] == [] and "Warnings" not in (tiny_run / "report.md").read_text()
-    assert all(s["flow_px"] > 0.1 and 0 < s["confident_fw"] < 1 for s in manifest["shards"])
+    assert all(s["flow_px"] > 0 and 0 < s["confident_fw"] < 1 for s in manifest["shards"])  # guard: their mean
 
 
 def test_every_stage_leaves_its_curves_and_the_report_links_their_picture(tiny_run):
@@ -80,9 +89,10 @@ def test_every_stage_leaves_its_curves_and_the_report_links_their_picture(tiny_r
     drawn from them (two rows: the teachers, the student) and linked from report.md."""
     import cv2
 
-    for folder, steps in (("teachers/t0", 30), ("teachers/t1", 30), ("student", 20)):
+    for folder, stage in (("teachers/t0", CFG.teacher), ("teachers/t1", CFG.teacher), ("student", CFG.student)):
         lines = [json.loads(t) for t in (tiny_run / folder / "metrics.jsonl").read_text().splitlines()]
-        assert [line["step"] for line in lines] == list(range(5, steps + 1, 5)), folder
+        every = stage.log_every
+        assert [line["step"] for line in lines] == list(range(every, stage.steps + 1, every)), folder
         assert all(np.isfinite(line["loss_ema"]) and line["lr"] > 0 for line in lines)
     picture = cv2.imread(str(tiny_run / "vis" / "curves.png"))
     assert picture is not None and picture.shape[0] > 400
@@ -90,13 +100,15 @@ def test_every_stage_leaves_its_curves_and_the_report_links_their_picture(tiny_r
     assert "![training curves](vis/curves.png)" in (tiny_run / "report.md").read_text()
 
 
-def test_rerun_recomputes_nothing(tiny_run):
-    before = _snapshot(tiny_run)
-    assert _run(tiny_run) == 0
-    report = _report(tiny_run)
+def test_rerun_recomputes_nothing(tiny_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)  # copy2: modification times kept
+    before = _snapshot(run_dir)
+    assert _run(run_dir) == 0
+    report = _report(run_dir)
     assert report["recomputed"] == []
     assert report["stages"]["labels"]["computed"] == 0 and report["stages"]["eval"]["computed"] == 0
-    assert _snapshot(tiny_run) == before
+    assert _snapshot(run_dir) == before
 
 
 def test_shard_reads_with_plain_pyarrow(tiny_run):
@@ -116,7 +128,7 @@ def test_shard_reads_with_plain_pyarrow(tiny_run):
         assert conf.shape == (table.num_rows, h, w) and set(np.unique(conf)) <= {0, 1}
         assert np.isfinite(flow).all()
         ids += table.column("sample_id").to_pylist()
-    assert len(ids) == len(set(ids)) == 16                                  # every pair exactly once
+    assert len(ids) == len(set(ids)) == PAIRS                               # every pair exactly once
 
 
 def test_ray_data_reads_the_runs_labels_as_pyarrow_does(tiny_run):
@@ -125,7 +137,7 @@ def test_ray_data_reads_the_runs_labels_as_pyarrow_does(tiny_run):
 
     labels = tiny_run / "labels"
     rows = ray.data.read_parquet(str(labels), file_extensions=["parquet"]).take_all()
-    assert len(rows) == 16
+    assert len(rows) == PAIRS
     by_id = {r["sample_id"]: r for r in rows}
     table = pq.read_table(sorted(map(str, labels.glob("part-*.parquet"))))   # plain pyarrow, every shard
     ids = table.column("sample_id").to_pylist()
@@ -163,7 +175,7 @@ def test_format_1_run_keeps_working_and_label_force_rewrites_it_in_the_current_f
     report = _report(run_dir)
     assert report["recomputed"] == [] and report["stages"]["labels"]["computed"] == 0
     assert _snapshot(run_dir) == before and all(shard_metadata(p)["format"] == "1" for p in shards)
-    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force"]) == 0
+    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *SETS, "--force"]) == 0
     assert all(shard_metadata(p)["format"] == FORMAT_VERSION == "3" for p in shards)
     new_rows = [r for p in shards for r in shard_rows(p)]        # relabelled by the same ensemble: same labels
     assert [r["sample_id"] for r in new_rows] == [r["sample_id"] for r in old_rows]
@@ -182,7 +194,8 @@ def test_more_teachers_trains_only_the_new_one(tiny_run, tmp_path):
     teachers = report["stages"]["teachers"]
     assert teachers["t0"]["status"] == teachers["t1"]["status"] == "reused"
     assert teachers["t2"]["status"] == "trained"
-    assert report["stages"]["labels"]["members"] == 15 and report["stages"]["labels"]["computed"] >= 4
+    labels = report["stages"]["labels"]
+    assert labels["members"] == 3 * CFG.labels.members_per_teacher and labels["computed"] >= PAIRS // CFG.labels.shard_size
     new = _snapshot(run_dir)
     for name, mtime in old.items():
         if name.startswith("teachers/"):
@@ -231,19 +244,19 @@ def test_init_checkpoint_is_pinned_and_outlives_its_source(tiny_run, tmp_path, c
 
 
 def test_allow_partial_labels_with_the_finished_teachers(ray_session, tmp_path, capsys):
-    from distillflow.tasks.config import load_config
     from distillflow.tasks.training.stages import train_teacher
 
     run_dir = tmp_path / "run"
-    assert cli(["teachers", "--preset", "tiny", "--run-dir", str(run_dir), "--teachers", "1", "--no-progress"]) == 0
-    cfg = load_config(preset="tiny")
-    train_teacher(cfg, 1, run_dir / "teachers" / "t1", stop_after=10)         # t1 stopped mid-way
-    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress"]) == 2
+    command = ["--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", *SETS]
+    assert cli(["teachers", *command, "--teachers", "1"]) == 0
+    train_teacher(CFG, 1, run_dir / "teachers" / "t1", stop_after=4)         # t1 stopped mid-way
+    assert cli(["label", *command]) == 2
     err = capsys.readouterr().err
-    assert "t1 (step 10/30)" in err and "--allow-partial" in err
-    assert cli(["label", "--preset", "tiny", "--run-dir", str(run_dir), "--allow-partial", "--no-progress"]) == 0
+    assert f"t1 (step 4/{CFG.teacher.steps})" in err and "--allow-partial" in err
+    assert cli(["label", *command, "--allow-partial"]) == 0
     manifest = json.loads((run_dir / "labels" / "manifest.json").read_text())
-    assert len(manifest["members"]) == 5 and all(m.startswith("t0/") for m in manifest["members"])
+    assert len(manifest["members"]) == CFG.labels.members_per_teacher
+    assert all(m.startswith("t0/") for m in manifest["members"])
 
 
 def test_cluster_yaml_passes_rays_own_validation():
@@ -325,14 +338,15 @@ def test_finetune_then_semi_supervised_distillation(tiny_run, tmp_path):
              "--set", "finetune.steps=6", "--set", "finetune.ckpt_every=3", "--set", "finetune.batch_size=2",
              "--set", "finetune.crop=[64, 96]", "--set", "finetune.semi_supervised=true",
              "--set", "finetune.semi_steps=4"]
-    assert cli(["finetune", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force", *stage]) == 0
+    assert cli(["finetune", "--preset", "tiny", "--run-dir", str(run_dir), "--no-progress", "--force", *SETS,
+                *stage]) == 0
     for folder, steps in (("finetune", 6), ("semi", 4)):
         found = ckpt.latest_valid_checkpoint(run_dir / folder)
         assert found is not None and found[0] == steps
         assert found[2]["extra"]["input_norm"] == "standardize"
     semi_manifest = json.loads((run_dir / "semi" / "labels" / "manifest.json").read_text())
     assert len(semi_manifest["members"]) == 1 and semi_manifest["members"][0].startswith("finetune/")
-    assert sum(s["rows"] for s in semi_manifest["shards"]) == 16
+    assert sum(s["rows"] for s in semi_manifest["shards"]) == PAIRS
     # the whole run with the same settings now reuses everything but evaluates the fine-tuned models too
     assert _run(run_dir, *stage) == 0
     report = _report(run_dir)

@@ -215,26 +215,27 @@ def test_device_is_chosen_at_run_time():
 
 @pytest.mark.slow
 def test_teacher_learns_flow_below_zero_flow_on_the_held_out_split(tmp_path):
-    """300 steps of stage 1 (about 130 s on 2 threads) already beat zero flow on unseen scenes; an untrained
-    network does not. Measured on an AMD EPYC (2 cores, no AVX-512): 3.21 px with 2 threads (3.37 with 1; 3.18 on an
-    Intel CPU with 1), against zero flow's 3.40: MKL's code paths and the thread count change the trajectory, so the
-    bound is zero flow itself (the demo trains longer and beats it by 30 %). The test takes both cores while it
-    trains (the suite runs one test at a time) and gives the process back its one thread."""
+    """300 steps of stage 1 on 48×64 frames (about 75 s on 2 threads) already beat zero flow on unseen scenes; an
+    untrained network does not. Measured on an AMD EPYC (2 cores, no GPU) with 2 threads: 2.16 px against zero
+    flow's 2.35 (on 64×96 frames, 3.21 against 3.40 in 165 s). MKL's code paths and the thread count change the
+    trajectory, so the bound is zero flow itself (the demo trains longer and beats it by 30 %). The test takes both
+    cores while it trains (the suite runs one test at a time) and gives the process back its one thread."""
     from distillflow.tasks.data.datasets import open_dataset
     from distillflow.tasks.evaluation.baselines import classical_flow
     from distillflow.tasks.evaluation.evaluate import evaluate
     from distillflow.tasks.infer import load_model
 
     cfg = load_config(preset="tiny", overrides=[
-        "train_data=[\"synthetic?split=train&n=64&size=64x96\"]", "teacher.steps=300", "teacher.ckpt_every=300",
-        "teacher.batch_size=4", "teacher.optim.lr=1e-3", "model.width=0.5", "teacher.warmup_fraction=0.99"])
+        "train_data=[\"synthetic?split=train&n=64&size=48x64\"]", "teacher.steps=300", "teacher.ckpt_every=300",
+        "teacher.batch_size=4", "teacher.crop=[48, 64]", "teacher.optim.lr=1e-3", "model.width=0.5",
+        "teacher.warmup_fraction=0.99"])
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
         result = train_teacher(cfg, 0, tmp_path / "t0")
     finally:
         torch.set_num_threads(threads)
-    held_out = open_dataset("synthetic?split=test&n=12&size=64x96")
+    held_out = open_dataset("synthetic?split=test&n=12&size=48x64")
     zero = evaluate(held_out, lambda s: classical_flow("zero", s.img1, s.img2), method="zero")["mean"]["epe_all"]
     trained = evaluate(held_out, load_model(result.checkpoints[-1]), method="teacher")["mean"]["epe_all"]
     from distillflow.tasks.infer import FlowModel

@@ -47,7 +47,6 @@ from ..errors import ConfigError
 from ..evaluation.evaluate import evaluate, require_labelled
 from ..evaluation.flow_vis import flow_scale, flow_to_color, labelled_grid
 from ..evaluation.metrics import flow_metrics
-from ..infer import FlowModel
 from ..io import checkpoint as ckpt
 from ..io.storage import StorageNotFoundError
 
@@ -69,13 +68,17 @@ class CurveOptions:
     val_data: str | None = None
     alpha1: float = 0.01
     alpha2: float = 0.5
+    #: what validation predicts with: ``predictor(network, info=..., alpha1=..., alpha2=...)`` → a callable of a
+    #: FlowSample giving {"flow", "occ", ...} (the stages pass :class:`tasks.infer.FlowModel`); needed only with
+    #: ``val_data`` and ``eval_every`` set
+    predictor: Callable[..., Callable] | None = None
 
     @classmethod
-    def of(cls, cfg) -> "CurveOptions":
-        """The options of a :class:`~tasks.config.Config`."""
+    def of(cls, cfg, *, predictor: Callable[..., Callable] | None = None) -> "CurveOptions":
+        """The options of a :class:`~tasks.config.Config`, validating with ``predictor``."""
         lg = cfg.logging
         return cls(tensorboard=lg.tensorboard, eval_every=lg.eval_every, val_data=lg.val_data,
-                   alpha1=cfg.alpha1, alpha2=cfg.alpha2)
+                   alpha1=cfg.alpha1, alpha2=cfg.alpha2, predictor=predictor)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -214,11 +217,16 @@ class TensorBoardLog:
 # Validation of the current weights
 
 class Validator:
-    """Evaluates the live network on a labelled dataset SPEC with :func:`tasks.evaluation.evaluate.evaluate`, leaving training
+    """Evaluates the live network on a labelled dataset SPEC with :func:`tasks.evaluation.evaluate.evaluate`, through
+    ``predictor(network, info=, alpha1=, alpha2=)`` (a :class:`tasks.infer.FlowModel`, say), leaving training
     untouched: no RNG draw survives it (torch, CUDA, NumPy and Python states restored) and every module's train/eval
     mode is put back."""
 
-    def __init__(self, spec: str, *, info: dict, alpha1: float, alpha2: float):
+    def __init__(self, spec: str, *, info: dict, alpha1: float, alpha2: float, predictor: Callable[..., Callable]):
+        if not callable(predictor):
+            raise TypeError(f"predictor = {predictor!r}; validation needs a callable that turns the network into a "
+                            f"predictor of samples (e.g. tasks.infer.FlowModel)")
+        self.predictor = predictor
         rng = ckpt.capture_rng()
         try:
             self.dataset = require_labelled(open_dataset(spec))
@@ -235,8 +243,8 @@ class Validator:
         modes = [(m, m.training) for m in model.modules()]
         rng = ckpt.capture_rng()
         try:
-            predictor = FlowModel(model, info=dict(self.info, source={"step": step}), alpha1=self.alpha1,
-                                  alpha2=self.alpha2)
+            predictor = self.predictor(model, info=dict(self.info, source={"step": step}), alpha1=self.alpha1,
+                                       alpha2=self.alpha2)
             # the dataset's coverage warning (e.g. no occlusion GT) is said once, not at every validation
             result = evaluate(self.dataset, predictor, method="validation",
                               warn=None if self._warned else warn)
@@ -278,7 +286,8 @@ class StageCurves:
         self.options, self.total, self.log_every, self.batch_size = options, total, log_every, batch_size
         self.device, self.writer, self.warn = device, writer, warn
         self.log = MetricsLog(fs, resumed_from=start, warn=warn) if writer else None
-        self.validator = (Validator(options.val_data, info=info, alpha1=options.alpha1, alpha2=options.alpha2)
+        self.validator = (Validator(options.val_data, info=info, alpha1=options.alpha1, alpha2=options.alpha2,
+                                    predictor=options.predictor)
                           if writer and options.eval_every > 0 and options.val_data else None)
         self.tb = TensorBoardLog(fs, resumed_from=start) if writer and options.tensorboard else None
         self._mark_step, self._mark_time, self._mark_wait = start, time.perf_counter(), 0.0

@@ -32,6 +32,7 @@ from ..data.transforms import (
     standard_augmentations,
 )
 from ..errors import ConfigError, DataError
+from ..infer import FlowModel
 from ..io.checkpoint import checkpoint_fingerprint, load_model_weights
 from ..io.modelfile import DEFAULT_LEVELS, network_options
 from ..io.storage import locate
@@ -196,7 +197,7 @@ def train_teacher(cfg: Config, index: int, out_dir: str | Path, *, init: str | P
     init_state = load_init_weights(cfg, source) if source else None
     return train(objective, model, cfg.teacher, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
-                 replicas=replicas, curves=CurveOptions.of(cfg))
+                 replicas=replicas, curves=CurveOptions.of(cfg, predictor=FlowModel))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -522,7 +523,7 @@ def train_student(cfg: Config, shard_paths: Sequence[str | Path], init_checkpoin
              "seed": seed, "init_from": str(init_checkpoint) if init_checkpoint else None}
     return train(objective, model, cfg.student, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
-                 replicas=replicas, curves=CurveOptions.of(cfg))
+                 replicas=replicas, curves=CurveOptions.of(cfg, predictor=FlowModel))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -599,4 +600,4 @@ def train_finetune(cfg: Config, init_checkpoint: str | Path | None, out_dir: str
              "config_hash": stage_hash or config_hash(cfg, section="finetune"), "seed": seed}
     return train(objective, model, stage, out_dir=out_dir, seed=seed, device=choose_device(cfg.device),
                  extra=extra, init_state=init_state, on_progress=on_progress, stop_after=stop_after, warn=warn,
-                 curves=CurveOptions.of(cfg))
+                 curves=CurveOptions.of(cfg, predictor=FlowModel))
