@@ -45,7 +45,7 @@ from tests.ray_helpers import (
 )
 from tests.reference_run import OVERRIDES, SETS, reference_config
 
-FINAL = ckpt.checkpoint_name(10)
+FINAL = ckpt.checkpoint_name(reference_config().teacher.steps)  # a teacher's last checkpoint
 #: the driver as the CLI runs it; one labelling task at a time (not hashed: the same run) so a kill lands mid-stage
 CLI_RUN = ["run", "--preset", "tiny", "--no-progress", *SETS, "--set", "labels.max_in_flight=1"]
 
