@@ -107,7 +107,14 @@ def simulate(out: Path) -> dict:
     # node loss is noticed in about 3 s (Ray's default health check takes 15 s or more)
     system = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 1000, "health_check_failure_threshold": 3}
     cluster = Cluster(initialize_head=True, head_node_args=dict(HEAD, _system_config=system))
-    found: dict = {}
+    found: dict = {"phase_s": {}}  # seconds of each scenario: where the module's minutes go
+    mark = time.monotonic()
+
+    def phase(name: str) -> None:
+        nonlocal mark
+        found["phase_s"][name] = round(time.monotonic() - mark, 1)
+        mark = time.monotonic()
+
     try:
         for _ in range(WORKERS):
             cluster.add_node(**WORKER)
@@ -115,6 +122,7 @@ def simulate(out: Path) -> dict:
         actors.init_ray(address=cluster.address)
         nodes = _nodes()
         found["nodes"] = nodes
+        phase("cluster_up")
 
         cfg = load_config(preset="tiny", overrides=TOO_LARGE + [o for o in OVERRIDES if not o.startswith(
             ("student.workers", "student.batch_size", "student.num_gpus"))])
@@ -124,6 +132,7 @@ def simulate(out: Path) -> dict:
             found["refused"] = None
         except ConfigError as err:
             found["refused"] = str(err)
+        phase("refusal")
 
         cfg = load_config(preset="tiny", overrides=OVERRIDES)
         check_cluster_resources(cfg, "run")
@@ -141,12 +150,15 @@ def simulate(out: Path) -> dict:
         driver._follow = follow
         found["report"] = {"results": [r["model"] for r in report["results"]], "stages": report["stages"]}
         found["placements"] = {name: r.get("placements") for name, r in results.items()}
+        phase("pipeline")
 
         probe = _probe_task()
         found["fan_out"] = ray.get([probe.options(num_cpus=0.5, num_gpus=0.5).remote() for _ in range(FAN_OUT)])
+        phase("fan_out")
 
         found["removal"] = _remove_mid_stage(cluster, load_config(preset="tiny", overrides=OVERRIDES),
                                              out / "removed")
+        phase("node_removal")
         return found
     finally:
         ray.shutdown()
