@@ -135,7 +135,6 @@ def ray_session():
     ray.shutdown()
 
 
-
 @pytest.fixture(scope="session")
 def reference_run(ray_session, tmp_path_factory):
     """The suite's one uninterrupted reference pipeline (tests/reference_run.py), run once per test session: its

@@ -11,10 +11,12 @@ from types import SimpleNamespace
 
 from distillflow.tasks.config import Config, load_config
 
-#: 8 pairs of 48×64, 2 teachers × 10 steps at lr 1e-3, 4 two-pair shards of 2 members per teacher, 24 student steps (steps are
-#: ~0.1 s here: enough of them that a kill lands mid-stage)
+#: the pairs of its training data
+PAIRS = 8
+#: PAIRS pairs of 48×64, 2 teachers × 10 steps at lr 1e-3, two-pair shards of 2 members per teacher, 24 student
+#: steps (steps are ~0.1 s here: enough of them that a kill lands mid-stage)
 OVERRIDES = [
-    "train_data=['synthetic?split=train&n=8&size=48x64']",
+    f"train_data=['synthetic?split=train&n={PAIRS}&size=48x64']",
     "eval_data=['synthetic?split=test&n=1&size=48x64']",
     "teacher.steps=10", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=1",
     "teacher.log_every=1", "teacher.optim.lr=1e-3",  # flow well above guards.min_flow_px after 10 steps

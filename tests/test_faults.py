@@ -50,10 +50,6 @@ FINAL = ckpt.checkpoint_name(reference_config().teacher.steps)  # a teacher's la
 CLI_RUN = ["run", "--preset", "tiny", "--no-progress", *SETS, "--set", "labels.max_in_flight=1"]
 
 
-def tiny_config() -> Config:
-    return reference_config()
-
-
 def model_tensors(path) -> dict:
     """The model state dict of a checkpoint (sha256 checked)."""
     return ckpt.load_model_weights(path)[0]
@@ -115,7 +111,7 @@ def temp_files(root: Path) -> list[str]:
 
 def run_pipeline_here(root: Path, cfg: Config | None = None) -> dict:
     """The driver's whole pipeline in this process, on the session Ray (torch threads restored afterwards)."""
-    cfg = cfg or tiny_config()
+    cfg = cfg or reference_config()
     # the eval stage runs in the driver with ray.num_cpus torch threads: 1 here, as the session Ray's workers share
     # the 2 cores (ray.* is not part of the config hash, so this is the same run as the CLI's)
     cfg.ray.num_cpus = 1
@@ -250,7 +246,7 @@ def test_driver_sigkill_during_labelling_and_student_then_rerun(reference, ray_s
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
-    RunDirectory.lease(root, tiny_config(), command="run").release()  # the killed driver's lease blocks no one
+    RunDirectory.lease(root, reference_config(), command="run").release()  # the killed driver's lease blocks no one
     assert not (root / "lease.json").exists()
     report = run_pipeline_here(root)  # the rerun that completes
     assert report["stages"]["labels"]["computed"] == 0, "finished shards were recomputed"
@@ -393,7 +389,7 @@ def test_kill_in_the_middle_of_a_write_never_exposes_a_partial_file(tmp_path):
     assert validate_shard(str(shard), expected_sha256=v1["sha256"]) == []
     assert np.all(tensor_values(read_shard(str(shard)), "flow_fw") / 64 == 1.0)
     assert temp_files(folder), "the kill did not happen during the write"
-    RunDirectory(tmp_path, tiny_config()).remove_stale_shards(folder, keep={shard.name})  # what a rerun does
+    RunDirectory(tmp_path, reference_config()).remove_stale_shards(folder, keep={shard.name})  # what a rerun does
     assert not temp_files(folder) and shard.exists()
 
 
@@ -416,7 +412,7 @@ def test_corrupt_final_checkpoints_are_detected_warned_and_recomputed(reference,
     t1 = root / "teachers" / "t1" / FINAL
     _flip_byte(t0)
     _truncate(t1)
-    cfg = tiny_config()
+    cfg = reference_config()
     capsys.readouterr()
     info = driver.stage_teachers(cfg, RunDirectory.open(root, cfg), ProgressBoard(enabled=False))
     err = capsys.readouterr().err
@@ -462,7 +458,7 @@ def test_student_stage_revalidates_shards_and_never_trains_on_a_tampered_one(ref
         row["flow_fw"] = row["flow_fw"] + 5.0  # a poisoned pseudo-label that passes the schema check
     meta = {k: v for k, v in shard_metadata(str(target)).items() if k != "rows"}
     write_shard(str(target), rows, metadata=meta)
-    cfg = tiny_config()
+    cfg = reference_config()
     capsys.readouterr()
     info = driver.stage_student(cfg, RunDirectory.open(root, cfg), ProgressBoard(enabled=False))
     err = capsys.readouterr().err

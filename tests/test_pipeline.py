@@ -20,7 +20,7 @@ import yaml
 
 from distillflow.orchestrator.cli import main as cli
 from distillflow.tasks.io import checkpoint as ckpt
-from tests.reference_run import SETS, reference_config
+from tests.reference_run import PAIRS, SETS, reference_config
 
 REPO = Path(__file__).resolve().parents[1]
 # the `ray` marker: tests/conftest.py adds it to every test that uses ray_session
@@ -28,8 +28,6 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: the suite's reference run (tests/reference_run.py): the tiny preset made smaller still
 CFG = reference_config()
-#: the pairs of its training data
-PAIRS = 8
 
 
 def _run(run_dir: Path, *extra: str) -> int:
