@@ -57,7 +57,10 @@ def init_ray(*, address: str | None, num_cpus: int | None = None, num_gpus: int 
     # Ray's INFO banner, are kept out of a local run's output
     logging.getLogger("ray._private.authentication.authentication_token_setup").addFilter(_quiet_token_notice)
     with _loopback_only():
-        ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+        # "local": a new Ray even where `ray start` left a cluster recorded on this machine (Ray's default would
+        # join that one, and refuse num_cpus)
+        ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                 _node_ip_address="127.0.0.1",
                  runtime_env=env, log_to_driver=True, logging_level=logging.WARNING)
     _STARTED_LOCAL[0] = True
     return True

@@ -108,16 +108,20 @@ def bench_ray(settings: bm.BenchSettings, *, workdir: Path, num_gpus: float) -> 
     }
 
 
-def _ray_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> dict:
-    """The Ray benchmark on the running Ray, or on a local one started (and stopped) here."""
+def _ray_sections(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> tuple[dict, dict]:
+    """The Ray benchmark and the data-parallel one on the running Ray, or on one local Ray started (and stopped)
+    here for both (its start-up is ``ray_init_s`` of the Ray section)."""
     t0 = time.perf_counter()
     started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2),
-                              num_gpus=1 if device.type == "cuda" else None)
+                              num_gpus=torch.cuda.device_count() if device.type == "cuda" else None)
     try:
         ray_init_s = time.perf_counter() - t0
-        out = bench_ray(settings, workdir=workdir, num_gpus=0.5 if device.type == "cuda" else 0.0)
-        out["ray_init_s"] = ray_init_s
-        return out
+        out = bench_ray(settings, workdir=workdir / "ray", num_gpus=0.5 if device.type == "cuda" else 0.0)
+        out.update(ray_init_s=ray_init_s, bench_s=time.perf_counter() - t0)
+        t2 = time.perf_counter()
+        data_parallel = bench_ddp(settings, workdir=workdir / "ddp", device=device)
+        data_parallel["bench_s"] = time.perf_counter() - t2
+        return out, data_parallel
     finally:
         if started:
             ray.shutdown()
@@ -179,17 +183,6 @@ def bench_ddp(settings: bm.BenchSettings, *, workdir: Path, device: torch.device
                                                     f"1 CPU ({gpus} GPU: two NCCL ranks cannot share one)"))
 
 
-def _ddp_section(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> dict:
-    """The data-parallel benchmark on a local Ray started (and stopped) here, or on the running one."""
-    started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2),
-                              num_gpus=torch.cuda.device_count() if device.type == "cuda" else None)
-    try:
-        return bench_ddp(settings, workdir=workdir, device=device)
-    finally:
-        if started:
-            ray.shutdown()
-
-
 def run_benchmarks(*, quick: bool) -> dict:
     """Every benchmark; the report as one JSON-able dict (``bench_s`` in each section: its own run time)."""
     from ..tasks.runtime import choose_device
@@ -215,14 +208,15 @@ def run_benchmarks(*, quick: bool) -> dict:
         _, labelled = section("labeling", lambda: bm.bench_labeling(settings, device=device,
                                                                      workdir=work / "labeling"))
         section("driver", lambda: bench_driver(settings, workdir=work / "driver"))
-        section("ray", lambda: _ray_section(settings, workdir=work / "ray", device=device))
         section("student_input", lambda: bm.bench_student_input(
             settings, shards=labelled["shards"], sha256=labelled["sha256"], init_checkpoint=labelled["members"][0],
             label_config=labelled["config"], workdir=work, device=device))
         section("teacher_input", lambda: bm.bench_teacher_input(settings, label_config=labelled["config"],
                                                                  workdir=work))
-        section("ddp", lambda: _ddp_section(settings, workdir=work / "ddp", device=device))
         section("scale", lambda: bm.bench_scale(settings, device=device, workdir=work / "scale"))
+        # the two on Ray share one and come last: nothing of this process's own work runs beside what a Ray leaves
+        # behind after ray.shutdown (its threads; Ray Train's detached helpers)
+        results["ray"], results["ddp"] = _ray_sections(settings, workdir=work, device=device)
     report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
     report["targets"] = bm.target_summary(report["benchmarks"])
     report["wall_s"] = time.perf_counter() - t_start

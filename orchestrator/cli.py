@@ -389,7 +389,7 @@ def _cmd_submit(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from ..tasks.export import export_checkpoint, export_onnx, export_program
+    from ..tasks.export import export_checkpoint, export_onnx, export_program, trace_forward_flow
     from ..tasks.infer import load_model
     from ..tasks.preflight import check_outputs
 
@@ -422,9 +422,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
         model = load_model(args.source, device="cpu")
     shape = (f"{args.batch or 'B'}×3×{size[0]}×{size[1]}" if size else
              f"{args.batch or 'B'}×3×H×W (H, W multiples of {getattr(model.network, 'multiple', 64)}, >= 128)")
+    # one torch.export trace serves both the program and the ONNX graph (tracing is most of an export's time)
+    traced = (trace_forward_flow(model.network, input_norm=model.input_norm, size=size, batch=args.batch)
+              if targets["program"] is not None and targets["onnx"] is not None else None)
     for kind, export in (("program", export_program), ("onnx", export_onnx)):
         if targets[kind] is not None:
-            out = export(model.network, targets[kind], input_norm=model.input_norm, size=size, batch=args.batch)
+            out = export(model.network, targets[kind], input_norm=model.input_norm, size=size, batch=args.batch,
+                         traced=traced)
             what = "torch.export program" if kind == "program" else "ONNX graph"
             print(f"wrote {out} ({what} for {shape} images in [0, 1] → B×2×H×W flow)")
     return 0

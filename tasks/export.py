@@ -43,7 +43,7 @@ from .runtime import normalize_images
 
 #: the model-file names this module has always offered (the format itself lives in tasks/io/modelfile.py)
 __all__ = ["MODEL_FILE", "MODEL_FORMAT", "check_model_record", "model_record", "save_model_file", "weights_sha256",
-           "export_checkpoint", "export_program", "export_onnx", "EXPORT_SUFFIXES", "ONNX_OPSET"]
+           "export_checkpoint", "export_program", "export_onnx", "trace_forward_flow", "EXPORT_SUFFIXES", "ONNX_OPSET"]
 
 #: exported files by suffix (what they are, and how to load one); tasks/infer.py refuses them as models
 EXPORT_SUFFIXES = EXPORTED_FILES
@@ -76,8 +76,8 @@ class _ForwardFlow(torch.nn.Module):
         return self.network(normalize_images(img1, self.input_norm), normalize_images(img2, self.input_norm))[0]
 
 
-def _traced(network: torch.nn.Module, *, input_norm: str, size: tuple[int, int] | None,
-            batch: int | None) -> torch.export.ExportedProgram:
+def trace_forward_flow(network: torch.nn.Module, *, input_norm: str, size: tuple[int, int] | None = None,
+                       batch: int | None = None) -> torch.export.ExportedProgram:
     """``torch.export`` of the forward flow: dynamic batch unless ``batch``; dynamic H, W (multiples of the
     network's ``multiple``, at least two of them) unless ``size`` = (H, W)."""
     multiple = int(getattr(network, "multiple", 64))
@@ -109,19 +109,23 @@ def _write(dest: str | os.PathLike, data: bytes) -> str:
 
 
 def export_program(network: torch.nn.Module, dest: str | os.PathLike, *, input_norm: str,
-                   size: tuple[int, int] | None = None, batch: int | None = None) -> str:
+                   size: tuple[int, int] | None = None, batch: int | None = None,
+                   traced: torch.export.ExportedProgram | None = None) -> str:
     """``torch.export`` the forward flow of ``network`` into ``dest`` (.pt2): any batch and any H, W that are
-    multiples of ``network.multiple`` (>= 2 of them), or the fixed ``size`` = (H, W) / ``batch`` given."""
-    program = _traced(network, input_norm=input_norm, size=size, batch=batch)
+    multiples of ``network.multiple`` (>= 2 of them), or the fixed ``size`` = (H, W) / ``batch`` given. ``traced``:
+    the program :func:`trace_forward_flow` made of the same network and arguments (not traced again)."""
+    program = traced or trace_forward_flow(network, input_norm=input_norm, size=size, batch=batch)
     buf = io.BytesIO()
     torch.export.save(program, buf)
     return _write(dest, buf.getvalue())
 
 
 def export_onnx(network: torch.nn.Module, dest: str | os.PathLike, *, input_norm: str,
-                size: tuple[int, int] | None = None, batch: int | None = None, opset: int = ONNX_OPSET) -> str:
+                size: tuple[int, int] | None = None, batch: int | None = None, opset: int = ONNX_OPSET,
+                traced: torch.export.ExportedProgram | None = None) -> str:
     """The forward flow of ``network`` as an ONNX graph in ``dest`` (inputs ``img1``, ``img2``: B×3×H×W in
-    [0, 1]; output ``flow``), with the same dynamic axes as :func:`export_program`; opset >= 16 (grid_sample)."""
+    [0, 1]; output ``flow``), with the same dynamic axes as :func:`export_program`; opset >= 16 (grid_sample).
+    ``traced``: as in :func:`export_program` (a program and a graph of one network share one trace)."""
     if opset < 16:
         raise ValueError(f"ONNX opset {opset} has no grid_sample (the warp); export with opset 16 or later")
     try:  # lazy: the ONNX exporter needs the optional `export` extra, nothing else here does
@@ -129,7 +133,7 @@ def export_onnx(network: torch.nn.Module, dest: str | os.PathLike, *, input_norm
     except ImportError:
         raise ConfigError("ONNX export needs the onnx and onnxscript packages; install them with "
                           "`pip install 'distillflow[export]'` (onnxruntime too, to run the graph)") from None
-    program = _traced(network, input_norm=input_norm, size=size, batch=batch)
+    program = traced or trace_forward_flow(network, input_norm=input_norm, size=size, batch=batch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's notes on axis names and skipped torchvision ops
         onnx_program = torch.onnx.export(program, dynamo=True, opset_version=opset, input_names=["img1", "img2"],

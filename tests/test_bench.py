@@ -176,9 +176,10 @@ def test_check_target_and_summary():
 def quick_report():
     env = dict(os.environ, OMP_NUM_THREADS="1", RAY_USAGE_STATS_ENABLED="0")
     env.pop("RAY_ADDRESS", None)
-    proc = subprocess.run([sys.executable, "-m", "distillflow", "bench", "--json", "--quick"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    # -X faulthandler: a crash in native code leaves the Python stack of every thread at the end of stderr
+    proc = subprocess.run([sys.executable, "-X", "faulthandler", "-m", "distillflow", "bench", "--json", "--quick"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-6000:]
     return json.loads(proc.stdout)  # exactly one JSON object on stdout: progress and Ray logs went to stderr
 
 

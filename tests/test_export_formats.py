@@ -4,7 +4,11 @@ file handed to --checkpoint says what it is."""
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
+import io
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -58,12 +62,28 @@ def reference(source: str, img1: torch.Tensor, img2: torch.Tensor) -> np.ndarray
     return flow.numpy()
 
 
+@pytest.fixture(scope="module")
+def exported(source, tmp_path_factory) -> SimpleNamespace:
+    """One ``distillflow export SOURCE -o m.pt --program m.pt2 --onnx m.onnx`` (the program and the graph share one
+    trace) and what it printed; the ONNX graph only where the `export` extra is installed."""
+    folder = tmp_path_factory.mktemp("exported")
+    out = SimpleNamespace(model=folder / "m.pt", program=folder / "m.pt2", onnx=None)
+    args = ["export", source, "-o", str(out.model), "--program", str(out.program)]
+    if importlib.util.find_spec("onnxscript") is not None:
+        out.onnx = folder / "m.onnx"
+        args += ["--onnx", str(out.onnx)]
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        out.code = cli_main(args)
+    out.printed = printed.getvalue()
+    return out
+
+
 @pytest.mark.slow
-def test_pt2_program_takes_other_batches_and_sizes_and_gives_the_checkpoint_flow(tmp_path, source, capsys):
-    program = tmp_path / "m.pt2"
-    assert cli_main(["export", source, "-o", str(tmp_path / "m.pt"), "--program", str(program)]) == 0
-    assert "multiples of 16" in capsys.readouterr().out
-    module = torch.export.load(str(program)).module()
+def test_pt2_program_takes_other_batches_and_sizes_and_gives_the_checkpoint_flow(exported, source):
+    assert exported.code == 0 and "multiples of 16" in exported.printed
+    assert "torch.export program" in exported.printed and exported.model.exists()
+    module = torch.export.load(str(exported.program)).module()
     for batch, h, w in SIZES:
         img1, img2 = frames(batch, h, w)
         out = module(img1, img2).detach().numpy()
@@ -74,12 +94,12 @@ def test_pt2_program_takes_other_batches_and_sizes_and_gives_the_checkpoint_flow
 
 
 @pytest.mark.slow
-def test_onnx_graph_run_by_onnxruntime_gives_the_checkpoint_flow_at_other_sizes(tmp_path, source, capsys):
+def test_onnx_graph_run_by_onnxruntime_gives_the_checkpoint_flow_at_other_sizes(exported, source):
+    pytest.importorskip("onnxscript")
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
-    out = tmp_path / "m.onnx"
-    assert cli_main(["export", source, "-o", str(out)]) == 0
-    assert "ONNX graph" in capsys.readouterr().out and not (tmp_path / "m.pt").exists()
+    assert exported.code == 0 and "ONNX graph" in exported.printed
+    out = exported.onnx
     graph = onnx.load(str(out))
     assert max(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 16
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
@@ -89,6 +109,30 @@ def test_onnx_graph_run_by_onnxruntime_gives_the_checkpoint_flow_at_other_sizes(
         flow = session.run(["flow"], {"img1": img1.numpy(), "img2": img2.numpy()})[0]
         assert flow.shape == (batch, 2, h, w)
         np.testing.assert_allclose(flow, reference(source, img1, img2), atol=1e-4)
+
+
+@pytest.mark.parametrize("suffix", [".pt2", ".onnx"])
+def test_o_with_a_program_suffix_writes_that_program_alone_from_one_trace(tmp_path, source, capsys, monkeypatch,
+                                                                          suffix):
+    """``-o OUT.pt2`` / ``-o OUT.onnx``: the exporter of that suffix writes OUT from the network's own trace, and no
+    model file is written (the exporters themselves are checked above)."""
+    from distillflow.tasks import export
+
+    calls = []
+
+    def record(kind):
+        def write(network, dest, *, input_norm, size, batch, traced):
+            calls.append((kind, Path(dest).name, traced))
+            Path(dest).write_bytes(b"program")
+            return str(dest)
+        return write
+
+    monkeypatch.setattr(export, "export_program", record("program"))
+    monkeypatch.setattr(export, "export_onnx", record("onnx"))
+    assert cli_main(["export", source, "-o", str(tmp_path / f"m{suffix}")]) == 0
+    assert calls == [("program" if suffix == ".pt2" else "onnx", f"m{suffix}", None)]
+    assert ("torch.export program" if suffix == ".pt2" else "ONNX graph") in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"m{suffix}"]
 
 
 @pytest.mark.parametrize("name", ["model.pt2", "model.onnx"])

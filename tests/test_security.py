@@ -240,8 +240,11 @@ time.sleep(600)
 def test_local_ray_binds_loopback_without_dashboard(tmp_path):
     """The local Ray that orchestrator.actors.init_ray starts: its node address is 127.0.0.1, every TCP socket its
     processes listen on (GCS, raylet, workers, agents) is bound to loopback, no dashboard URL exists and nothing of
-    it listens on the dashboard port 8265."""
+    it listens on the dashboard port 8265; a cluster `ray start` recorded on the machine is not joined."""
     ray_tmp = short_temp_dir("dfs")
+    # a cluster `ray start` recorded on the machine (here unreachable) is not joined: address=None starts a local Ray
+    (Path(ray_tmp) / "ray").mkdir(parents=True)
+    (Path(ray_tmp) / "ray" / "ray_current_cluster").write_text("127.0.0.1:1\n")
     proc = subprocess.Popen([PYTHON, "-c", _RAY_PROBE], cwd=REPO, env=subprocess_env(RAY_TMPDIR=ray_tmp),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
