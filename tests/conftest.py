@@ -5,17 +5,21 @@ every test using the reference pipeline (``reference_run``, tests/reference_run.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from tests.measure_durations import SLOW_S
+from tests.ray_helpers import PYTHON, short_temp_dir, subprocess_env
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -90,9 +94,10 @@ def measured_durations() -> dict:
     return {"tests": data.get("tests", {}), "setup": data.get("setup", {})}
 
 
-#: session fixtures that take SLOW_S or more to set up (the reference pipeline: ~40 s on 2 cores): every test using
-#: one runs in the slow part, so that only one part of README's test command pays it
-SLOW_SESSION_FIXTURES = {"reference_run"}
+#: session fixtures that take SLOW_S or more to set up (the reference pipeline: ~40 s on 2 cores; the simulated
+#: cluster: ~3 min): every test using one runs in the slow part, so that only one part of README's test command pays
+#: it
+SLOW_SESSION_FIXTURES = {"reference_run", "simulated_cluster"}
 
 
 def _shared_fixtures(item: pytest.Item) -> set[tuple[str, str]]:
@@ -135,13 +140,52 @@ def ray_session():
     ray.shutdown()
 
 
+def built_once(tmp_path_factory: pytest.TempPathFactory, name: str, build) -> Path:
+    """The folder ``name`` that ``build(folder)`` fills once per pytest run: in one process, or, under pytest-xdist,
+    in the first worker that asks (the others wait on a lock, then read what it built; a build that failed is tried
+    again by the next). What is built there is only read afterwards."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    shared = tmp_path_factory.getbasetemp().parent  # one per pytest run, shared by its workers
+    folder, done = shared / name, shared / f"{name}.done"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.write_text(worker)
+    return folder
+
+
 @pytest.fixture(scope="session")
 def reference_run(ray_session, tmp_path_factory):
-    """The suite's one uninterrupted reference pipeline (tests/reference_run.py), run once per test session: its
-    folder (``.root``) and config (``.cfg``). Tests read it or copy it; none writes into it."""
-    from tests.reference_run import run_reference
+    """The suite's one uninterrupted reference pipeline (tests/reference_run.py), run once per pytest run (once for
+    all xdist workers): its folder (``.root``) and config (``.cfg``). Tests read it or copy it; none writes into it."""
+    from tests.reference_run import reference_config, run_reference
 
-    return run_reference(tmp_path_factory.mktemp("reference") / "run")
+    folder = built_once(tmp_path_factory, "reference", lambda f: run_reference(f / "run"))
+    return SimpleNamespace(root=folder / "run", cfg=reference_config())
+
+
+def _simulate_cluster(folder: Path) -> None:
+    """tests/test_cluster_sim.py as a script into ``folder`` (found.json, the run folders), in its own process and
+    Ray temp dir."""
+    proc = subprocess.run([PYTHON, "-m", "tests.test_cluster_sim", str(folder)], cwd=REPO,
+                          env=subprocess_env(RAY_TMPDIR=short_temp_dir("dfc")), capture_output=True, text=True,
+                          timeout=540)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+
+
+@pytest.fixture(scope="session")
+def simulated_cluster(tmp_path_factory):
+    """The findings of one simulated multi-node GPU cluster (tests/test_cluster_sim.py), once per pytest run: its
+    found.json, with ``root`` the folder of the runs it left (``run``: the data-parallel reference)."""
+    folder = built_once(tmp_path_factory, "cluster", _simulate_cluster)
+    return dict(json.loads((folder / "found.json").read_text()), root=folder)
 
 
 #: the moto server of this test session (started before the first test, see pytest_collection_finish)

@@ -50,3 +50,21 @@ def run_reference(root: Path) -> SimpleNamespace:
         torch.set_num_threads(1)  # the eval stage sets the driver's threads to ray.num_cpus
     assert code == 0, f"the reference run failed (exit {code})"
     return SimpleNamespace(root=root, cfg=reference_config())
+
+
+#: the data-parallel reference: 8 pairs of 48×64; 2 teachers × 8 steps of global batch 2 on 2 workers (the first 4
+#: steps are the warm-up on all pixels), 2 shards of 4 pairs, a student of 4 steps of global batch 2 on 2 workers.
+#: It runs once per pytest run, on the simulated multi-node cluster of tests/test_cluster_sim.py (which adds
+#: declared GPUs: unhashed, on CPU the same weights as on the session Ray); tests/test_ddp.py compares with it.
+DATA_PARALLEL_OVERRIDES = [
+    "train_data=['synthetic?split=train&n=8&size=48x64']",
+    "eval_data=['synthetic?split=test&n=1&size=48x64']",
+    "teacher.count=2", "teacher.steps=8", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=2",
+    "teacher.warmup_fraction=0.5", "teacher.log_every=1", "teacher.workers=2", "teacher.num_cpus=0.5",
+    "labels.shard_size=4", "labels.members_per_teacher=2",
+    "student.steps=4", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=2",
+    "student.log_every=1", "student.workers=2", "student.num_cpus=1",
+    # 8 teacher steps move the flow by about 0.1 px, the flow guard's default bound: these runs are of the data
+    # parallelism, the guards have theirs (tests/test_guards.py)
+    "guards.min_flow_px=0.01",
+]

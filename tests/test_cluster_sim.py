@@ -7,21 +7,22 @@ the middle of a data-parallel teacher is survived by the restart policy, the run
 uninterrupted one (docs/guarantees.md: bitwise across restarts on CPU).
 
 The cluster cannot share the session Ray of conftest.py, so it runs in a subprocess (this file run as a script, once
-per module), with its own RAY_TMPDIR: the address file Cluster writes never reaches another Ray user of the machine.
+per pytest run: the session fixture ``simulated_cluster``), with its own RAY_TMPDIR: the address file Cluster writes
+never reaches another Ray user of the machine. Its pipeline is the data-parallel reference that tests/test_ddp.py
+compares with.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.ray_helpers import PYTHON, REPO, short_temp_dir, subprocess_env
+from tests.reference_run import DATA_PARALLEL_OVERRIDES
 
 pytestmark = pytest.mark.slow
 
@@ -29,17 +30,11 @@ pytestmark = pytest.mark.slow
 HEAD = {"num_cpus": 1, "num_gpus": 0}
 WORKER = {"num_cpus": 2, "num_gpus": 2}
 WORKERS = 2
-#: the paper preset's shape at tiny size: whole GPUs per teacher / student rank, 2 ranks each, half-GPU labelling
-OVERRIDES = [
-    "train_data=['synthetic?split=train&n=8&size=48x64']",
-    "eval_data=['synthetic?split=test&n=1&size=48x64']",
-    "teacher.count=2", "teacher.steps=8", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=2",
-    "teacher.warmup_fraction=0.5", "teacher.log_every=1", "teacher.workers=2", "teacher.num_cpus=0.5",
-    "teacher.num_gpus=1",
-    "labels.shard_size=4", "labels.members_per_teacher=2", "labels.num_gpus=0.5", "labels.num_cpus=0.5",
-    "labels.max_in_flight=2",
-    "student.steps=4", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=2",
-    "student.log_every=1", "student.workers=2", "student.num_cpus=0.5", "student.num_gpus=1",
+#: the data-parallel reference (tests/reference_run.py) in the paper preset's shape: whole GPUs per teacher / student
+#: rank, 2 ranks each, half-GPU labelling fanned out over the nodes
+OVERRIDES = DATA_PARALLEL_OVERRIDES + [
+    "teacher.num_gpus=1", "labels.num_gpus=0.5", "labels.num_cpus=0.5", "labels.max_in_flight=2",
+    "student.num_cpus=0.5", "student.num_gpus=1",
 ]
 #: what the cluster cannot hold: 4 student ranks of 2 GPUs each (a node has 2)
 TOO_LARGE = ["student.workers=4", "student.batch_size=4", "student.num_gpus=2"]
@@ -169,18 +164,10 @@ def simulate(out: Path) -> dict:
 # The tests
 
 @pytest.fixture(scope="module")
-def sim(tmp_path_factory):
-    """The findings of one simulation (this file as a script, in its own process and Ray temp dir)."""
-    out = tmp_path_factory.mktemp("cluster")
-    env = subprocess_env(RAY_TMPDIR=short_temp_dir("dfc"))
-    t0 = time.monotonic()
-    proc = subprocess.run([PYTHON, "-m", "tests.test_cluster_sim", str(out)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=540)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    found = json.loads((out / "found.json").read_text())
-    found["wall_s"] = time.monotonic() - t0
-    found["root"] = out
-    return found
+def sim(simulated_cluster):
+    """The findings of the one simulation of this pytest run (tests/conftest.py: this file as a script, in its own
+    process and Ray temp dir)."""
+    return simulated_cluster
 
 
 def test_the_paper_shaped_pipeline_finishes_on_cpu(sim):

@@ -3,7 +3,8 @@ workers each (at once) and a 2-worker student; 2 workers at batch 1 against 1 wo
 2-worker run with 1 worker; SIGKILL of one worker mid-run.
 
 Every job shares the session Ray (2 CPUs): the teachers' workers take 0.5 CPU each (both teachers run at once), the
-student's 1 CPU each. One uninterrupted pipeline run (module fixture) is the reference of the other tests.
+student's 1 CPU each. The uninterrupted pipeline the other tests compare with is the data-parallel reference
+(tests/reference_run.py), run once per pytest run on the simulated cluster of tests/test_cluster_sim.py.
 
 Tolerances: 2 workers at batch 1 and 1 worker at batch 2 compute the same mean gradient (the warm-up loss is a mean
 over samples of equal size) in another float32 summation order (a batch-2 convolution's weight gradient against two
@@ -14,6 +15,7 @@ sample order moves weights by about lr. The tests allow 5 % of lr and check that
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -39,23 +41,11 @@ from distillflow.tasks.training.stages import (
 )
 from distillflow.tasks.training.train import Replicas, read_state
 from tests.ray_helpers import wait_for
+from tests.reference_run import DATA_PARALLEL_OVERRIDES
 
 # the `ray` marker: tests/conftest.py adds it to every test that uses ray_session
 
-#: 8 pairs of 48×64; 2 teachers × 8 steps of global batch 2 on 2 workers (the first 4 steps are the warm-up on
-#: all pixels), 2 shards of 4 pairs, a student of 4 steps of global batch 2 on 2 workers
-OVERRIDES = [
-    "train_data=['synthetic?split=train&n=8&size=48x64']",
-    "eval_data=['synthetic?split=test&n=1&size=48x64']",
-    "teacher.count=2", "teacher.steps=8", "teacher.ckpt_every=2", "teacher.crop=[48,64]", "teacher.batch_size=2",
-    "teacher.warmup_fraction=0.5", "teacher.log_every=1", "teacher.workers=2", "teacher.num_cpus=0.5",
-    "labels.shard_size=4", "labels.members_per_teacher=2",
-    "student.steps=4", "student.ckpt_every=2", "student.crop=[48,64]", "student.batch_size=2",
-    "student.log_every=1", "student.workers=2", "student.num_cpus=1",
-    # 8 teacher steps move the flow by about 0.1 px, the flow guard's default bound: these tests are of the data
-    # parallelism, the guards have theirs (tests/test_guards.py)
-    "guards.min_flow_px=0.01",
-]
+OVERRIDES = DATA_PARALLEL_OVERRIDES
 LR = 3e-4  # the tiny preset's teacher lr
 
 
@@ -85,10 +75,11 @@ def run_here(root: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def pipeline(ray_session, tmp_path_factory):
-    """One uninterrupted tiny pipeline with data-parallel teachers and student."""
-    root = tmp_path_factory.mktemp("ddp") / "run"
-    return SimpleNamespace(root=root, report=run_here(root), cfg=tiny_config())
+def pipeline(simulated_cluster):
+    """The uninterrupted pipeline with data-parallel teachers and student: the data-parallel reference, run once per
+    pytest run on the simulated cluster (tests/test_cluster_sim.py). Tests read it; a rerun works on a copy."""
+    root = simulated_cluster["root"] / "run"
+    return SimpleNamespace(root=root, report=json.loads((root / "report.json").read_text()), cfg=tiny_config())
 
 
 def copy_checkpoint_to(src_dir: Path, step: int, dest: Path) -> None:
@@ -99,7 +90,7 @@ def copy_checkpoint_to(src_dir: Path, step: int, dest: Path) -> None:
         shutil.copy2(src_dir / (name + suffix), dest / (name + suffix))
 
 
-def test_two_worker_teachers_and_student_run_end_to_end_and_a_rerun_reuses_them(pipeline):
+def test_two_worker_teachers_and_student_run_end_to_end_and_a_rerun_reuses_them(pipeline, ray_session, tmp_path):
     report = pipeline.report
     teachers = report["stages"]["teachers"]
     assert {k: (v["status"], v["workers"], v["steps"]) for k, v in teachers.items()} == \
@@ -119,7 +110,10 @@ def test_two_worker_teachers_and_student_run_end_to_end_and_a_rerun_reuses_them(
     # the two teachers are two runs (their own seeds), not one run written twice
     assert max_difference(pipeline.root / "teachers" / "t0" / ckpt.checkpoint_name(8),
                           pipeline.root / "teachers" / "t1" / ckpt.checkpoint_name(8)) > 0
-    again = run_here(pipeline.root)
+    # rerun on the session Ray, without the simulated GPUs (unhashed): nothing is recomputed
+    copy = tmp_path / "run"
+    shutil.copytree(pipeline.root, copy)
+    again = run_here(copy)
     assert again["recomputed"] == []
 
 

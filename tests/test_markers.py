@@ -36,7 +36,8 @@ def test_every_collected_test_carries_the_markers_its_fixtures_and_durations_giv
         if measured["tests"].get(item.nodeid, 0.0) >= conftest.SLOW_S:
             assert "slow" in marks, item.nodeid
         if conftest.SLOW_SESSION_FIXTURES & set(item.fixturenames):
-            assert "slow" in marks and "ray" in marks, item.nodeid  # the reference pipeline runs on the session Ray
+            # (`ray` as well where the fixture runs on the session Ray, as the reference pipeline does: above)
+            assert "slow" in marks, item.nodeid
 
 
 def test_the_committed_durations_file_reads(tmp_path, monkeypatch):
