@@ -44,8 +44,11 @@ def _free_port() -> int:
 # (Ray's workers included, which inherit this environment) talks to S3. The server starts only when a selected
 # test needs it, before the first test runs.
 # Chosen once per test process: a second import of this file (``from tests import conftest`` in a test module, beside
-# pytest's own ``conftest``) must not move the endpoint away from the server already started.
-S3_PORT = int(os.environ.setdefault("DISTILLFLOW_TEST_S3_PORT", str(_free_port())))
+# pytest's own ``conftest``) must not move the endpoint away from the server already started. Each pytest-xdist
+# worker runs a server of its own, on a port of its own (a variable per worker: they inherit the controller's).
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+S3_PORT = int(os.environ.setdefault(f"DISTILLFLOW_TEST_S3_PORT_{_WORKER.upper()}" if _WORKER else
+                                    "DISTILLFLOW_TEST_S3_PORT", str(_free_port())))
 os.environ.update(AWS_ENDPOINT_URL=f"http://127.0.0.1:{S3_PORT}", AWS_ACCESS_KEY_ID="testing",
                   AWS_SECRET_ACCESS_KEY="testing", AWS_DEFAULT_REGION="us-east-1", AWS_REGION="us-east-1",
                   AWS_EC2_METADATA_DISABLED="true", AWS_CONFIG_FILE=os.devnull,
@@ -144,8 +147,7 @@ def built_once(tmp_path_factory: pytest.TempPathFactory, name: str, build) -> Pa
     """The folder ``name`` that ``build(folder)`` fills once per pytest run: in one process, or, under pytest-xdist,
     in the first worker that asks (the others wait on a lock, then read what it built; a build that failed is tried
     again by the next). What is built there is only read afterwards."""
-    worker = os.environ.get("PYTEST_XDIST_WORKER")
-    if worker is None:
+    if _WORKER is None:
         folder = tmp_path_factory.mktemp(name)
         build(folder)
         return folder
@@ -157,7 +159,7 @@ def built_once(tmp_path_factory: pytest.TempPathFactory, name: str, build) -> Pa
             shutil.rmtree(folder, ignore_errors=True)
             folder.mkdir()
             build(folder)
-            done.write_text(worker)
+            done.write_text(_WORKER)
     return folder
 
 
