@@ -29,7 +29,8 @@ VARIANTS = ("width0.25", "width0.375", "compile-network", "compile-loss")
 
 
 def _step(variant: str, *, device: torch.device) -> Callable[[], float]:
-    """The demo step with ``variant`` applied (``demo``: none), compiled where it asks and warmed up."""
+    """The demo step with ``variant`` applied (``demo``: none; :func:`measure` checks the names), compiled where it
+    asks and warmed up."""
     settings = dict(DEMO)
     if _is_width(variant):
         settings["width"] = float(variant[len("width"):])
@@ -52,8 +53,6 @@ def _step(variant: str, *, device: torch.device) -> Callable[[], float]:
                 TeacherObjective.loss = eager
 
         return _warm(with_compiled_loss)
-    elif variant != "demo":
-        raise ValueError(f"unknown variant {variant!r}; choose from demo, {', '.join(VARIANTS)}")
     return _warm(train_step.teacher_step_fn(device=device, **settings))
 
 

@@ -108,20 +108,15 @@ def bench_ray(settings: bm.BenchSettings, *, workdir: Path, num_gpus: float) -> 
     }
 
 
-def _ray_sections(settings: bm.BenchSettings, *, workdir: Path, device: torch.device) -> tuple[dict, dict]:
-    """The Ray benchmark and the data-parallel one on the running Ray, or on one local Ray started (and stopped)
-    here for both (its start-up is ``ray_init_s`` of the Ray section)."""
+@contextlib.contextmanager
+def _ray_for_benchmarks(device: torch.device) -> Iterator[float]:
+    """The running Ray, or one local Ray started here for the Ray benchmarks (and stopped after them); yields the
+    seconds its start took."""
     t0 = time.perf_counter()
     started = actors.init_ray(address=None, num_cpus=max(2, os.cpu_count() or 2),
                               num_gpus=torch.cuda.device_count() if device.type == "cuda" else None)
     try:
-        ray_init_s = time.perf_counter() - t0
-        out = bench_ray(settings, workdir=workdir / "ray", num_gpus=0.5 if device.type == "cuda" else 0.0)
-        out.update(ray_init_s=ray_init_s, bench_s=time.perf_counter() - t0)
-        t2 = time.perf_counter()
-        data_parallel = bench_ddp(settings, workdir=workdir / "ddp", device=device)
-        data_parallel["bench_s"] = time.perf_counter() - t2
-        return out, data_parallel
+        yield time.perf_counter() - t0
     finally:
         if started:
             ray.shutdown()
@@ -216,7 +211,11 @@ def run_benchmarks(*, quick: bool) -> dict:
         section("scale", lambda: bm.bench_scale(settings, device=device, workdir=work / "scale"))
         # the two on Ray share one and come last: nothing of this process's own work runs beside what a Ray leaves
         # behind after ray.shutdown (its threads; Ray Train's detached helpers)
-        results["ray"], results["ddp"] = _ray_sections(settings, workdir=work, device=device)
+        with _ray_for_benchmarks(device) as ray_init_s:
+            section("ray", lambda: dict(bench_ray(settings, workdir=work / "ray",
+                                                  num_gpus=0.5 if device.type == "cuda" else 0.0),
+                                        ray_init_s=ray_init_s))
+            section("ddp", lambda: bench_ddp(settings, workdir=work / "ddp", device=device))
     report["benchmarks"] = {name: bm.attach_targets(name, results[name]) for name in bm.SECTIONS}
     report["targets"] = bm.target_summary(report["benchmarks"])
     report["wall_s"] = time.perf_counter() - t_start
