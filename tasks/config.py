@@ -198,6 +198,11 @@ class TeacherConfig(StageConfig):
     #: paper does not say) computes every loss on the full-resolution flow only: [1.0]. More entries add coarser
     #: levels, up to the networks' 6, at least one > 0 (the student has its own key, student.level_weights)
     level_weights: list[float] = field(default_factory=lambda: [1.0])
+    #: the level weights once the occlusion-aware phase starts (after the warm-up), finest first; ~ (null) =
+    #: level_weights throughout. Ours: e.g. [1.0] keeps the coarse levels for the all-pixel warm-up, where they get a
+    #: short teacher off zero flow, and puts the loss on the full-resolution flow after it, where coarse levels
+    #: average an occluded pixel's motion with its neighbours'
+    level_weights_after_warmup: list[float] | None = None
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     #: start every teacher from this checkpoint's weights (e.g. a teacher of the synthetic demo, then adapt it to
     #: your own frames) instead of a seeded random init; a local path or URI, checked like any checkpoint. A
@@ -744,6 +749,8 @@ def validate(cfg: Config) -> Config:
     _check(0 <= t.warmup_fraction < 1, "teacher.warmup_fraction", t.warmup_fraction, "0 <= fraction < 1")
     _check(0 < t.max_occluded <= 1, "teacher.max_occluded", t.max_occluded, "a share in (0, 1]; 1 = no guard")
     check_level_weights("teacher.level_weights", t.level_weights)
+    if t.level_weights_after_warmup is not None:
+        check_level_weights("teacher.level_weights_after_warmup", t.level_weights_after_warmup)
     cfg.student.check_level_weights()
     _check(t.keep >= 1, "teacher.keep", t.keep, "at least 1")
     _check(t.pretrain in PRETRAIN, "teacher.pretrain", t.pretrain, f"one of {', '.join(PRETRAIN)}")
@@ -947,6 +954,7 @@ _HASHED_UNLESS_DEFAULT[("student", "level_weights")] = [1.0]
 _HASHED_UNLESS_DEFAULT[("student", "shuffle_shards")] = 1
 _HASHED_UNLESS_DEFAULT[("teacher", "members")] = "last"
 _HASHED_UNLESS_DEFAULT[("model", "levels")] = 6
+_HASHED_UNLESS_DEFAULT[("teacher", "level_weights_after_warmup")] = None
 
 
 #: keys hashed as they train (``level_weights_key``: trailing zero weights dropped), so a value that trains the same

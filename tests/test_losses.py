@@ -497,6 +497,44 @@ def test_the_students_levels_are_its_own_key():
     assert dis["two"] > dis["default"] * 1.05
 
 
+def test_the_teachers_levels_after_the_warm_up_are_their_own_key():
+    """teacher.level_weights_after_warmup: the warm-up trains teacher.level_weights, the occlusion-aware phase after
+    it the other weights (here the full-resolution flow alone); unset, level_weights hold throughout; set, it is
+    hashed, unset it keeps the teachers' hash."""
+    from distillflow.tasks.config import _strip, config_hash, load_config, to_dict
+    from distillflow.tasks.training.stages import TeacherObjective
+
+    g = torch.Generator().manual_seed(5)
+    pyramid = [torch.randn(2, 2, 16, 24, generator=g) * 2, torch.randn(2, 2, 8, 12, generator=g)]
+
+    class Fixed(torch.nn.Module):
+        """Returns the same two-level pyramid for any input pair (forward, then backward batch)."""
+
+        def forward(self, a, b):
+            return pyramid
+
+    batch = {"img1": torch.rand(1, 3, 16, 24, generator=g), "img2": torch.rand(1, 3, 16, 24, generator=g)}
+    fw, bw = [f[:1] for f in pyramid], [f[1:] for f in pyramid]
+
+    def direct(weights, occlusion):
+        total, _ = multiscale_teacher_loss(batch["img1"], batch["img2"], fw, bw, weights=weights,
+                                           use_occlusion=occlusion, max_occluded=0.5)
+        return float(total)
+
+    two = ["teacher.level_weights=[1.0, 0.5]", "teacher.steps=10", "teacher.warmup_fraction=0.5"]
+    cfgs = {name: load_config(preset="tiny", overrides=two + extra)
+            for name, extra in (("unset", []), ("after", ["teacher.level_weights_after_warmup=[1.0]"]))}
+    for name, cfg in cfgs.items():
+        objective = TeacherObjective(cfg, data=None, seed=0)
+        warm, _ = objective.loss(Fixed(), batch, step=4)
+        late, _ = objective.loss(Fixed(), batch, step=5)
+        assert float(warm) == pytest.approx(direct([1.0, 0.5], False), rel=1e-6)
+        assert float(late) == pytest.approx(direct([1.0, 0.5] if name == "unset" else [1.0], True), rel=1e-6)
+    assert direct([1.0, 0.5], True) > direct([1.0], True) * 1.05  # the coarse level is a visible share
+    assert config_hash(cfgs["after"], section="teacher") != config_hash(cfgs["unset"], section="teacher")
+    assert "level_weights_after_warmup" not in _strip(to_dict(cfgs["unset"]))["teacher"]
+
+
 def test_coarse_student_targets_are_confidence_weighted():
     """A 2×2 block with flows 4, 4, 4 (confident) and 100 (unconfident) downsamples to 4·½ = 2 px at half resolution
     (an area average over all four would give 14.25·½); a block with one confident pixel of four is unconfident."""

@@ -114,8 +114,10 @@ class TeacherObjective:
         fw, bw = predict_pair(model, batch["img1"], batch["img2"])
         # Warm-up: photometric loss on all pixels first, to avoid the trivial "everything occluded" solution.
         use_occ = t.occlusion and step >= self.warmup_steps
+        after = step >= self.warmup_steps and t.level_weights_after_warmup is not None
+        weights = t.level_weights_after_warmup if after else t.level_weights
         total, terms = losses.multiscale_teacher_loss(
-            batch["img1"], batch["img2"], fw, bw, weights=t.level_weights, photometric=t.photometric,
+            batch["img1"], batch["img2"], fw, bw, weights=weights, photometric=t.photometric,
             smooth_weight=t.smooth_weight, use_occlusion=use_occ, alpha1=self.cfg.alpha1, alpha2=self.cfg.alpha2,
             max_occluded=t.max_occluded if t.max_occluded < 1 else None, global_batch=self.replicas)
         return total, _scalars(dict(terms, flow_px=flow_px(fw[0])))
