@@ -312,11 +312,12 @@ def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
     collect_teachers(board, [("", launched)], retries=cfg.ray.max_failures)
     info = launched[0]
     warmup = int(round(cfg.teacher.warmup_fraction * cfg.teacher.steps))
-    findings = []
+    findings, advice = [], guards.what_to_try(cfg)
     for i in range(cfg.teacher.count):
         lines, stage = read_metrics(RunFS.open(run.teacher_dir(i))), f"teachers: t{i}"
-        findings += [guards.check_loss_fell(lines, stage=stage, warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop),
-                     guards.check_flow_collapsed(lines, stage=stage, min_flow_px=cfg.guards.min_flow_px)]
+        findings += [guards.check_loss_fell(lines, stage=stage, warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop,
+                                            advice=advice),
+                     guards.check_flow_collapsed(lines, stage=stage, min_flow_px=cfg.guards.min_flow_px, advice=advice)]
     return _guarded(cfg, board, info, findings)
 
 
@@ -340,9 +341,11 @@ def stage_pretrain(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
                 "wall_s": round(result["wall_s"], 2), "last_loss": result["last_loss"]}
     lines = read_metrics(RunFS.open(out))
     warmup = int(round(pre.teacher.warmup_fraction * pre.teacher.steps))
+    advice = guards.what_to_try(cfg, stage="pretrain")
     return _guarded(cfg, board, info, [
-        guards.check_loss_fell(lines, stage="pretrain", warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop),
-        guards.check_flow_collapsed(lines, stage="pretrain", min_flow_px=cfg.guards.min_flow_px)])
+        guards.check_loss_fell(lines, stage="pretrain", warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop,
+                               advice=advice),
+        guards.check_flow_collapsed(lines, stage="pretrain", min_flow_px=cfg.guards.min_flow_px, advice=advice)])
 
 
 def _guarded(cfg: Config, board: ProgressBoard, info: dict, findings: list) -> dict:
@@ -427,9 +430,10 @@ def label_with(cfg: Config, run: RunDirectory, board: ProgressBoard, *, members:
         # again and counts on its own)
         info["actors"] = len(loads)
         info["checkpoint_loads_per_member"] = max(n for per in loads.values() for n in per.values())
-    g = cfg.guards
-    return _guarded(cfg, board, info, [guards.check_label_flow(shards, stage=desc, min_flow_px=g.min_flow_px),
-                                       guards.check_confident_share(shards, stage=desc, margin=g.confident_margin)])
+    g, advice = cfg.guards, guards.what_to_try(cfg)
+    return _guarded(cfg, board, info, [
+        guards.check_label_flow(shards, stage=desc, min_flow_px=g.min_flow_px, advice=advice),
+        guards.check_confident_share(shards, stage=desc, margin=g.confident_margin, advice=advice)])
 
 
 def _checked(entry: dict, path: str, run: RunDirectory, *, frames: str, format_version: str | None = None) -> dict:
@@ -584,10 +588,11 @@ def _student_guards(cfg: Config, out: str) -> list:
     """The student's guards on its metrics.jsonl: its flow collapsed, its loss at the floor of an exact copy."""
     lines = read_metrics(RunFS.open(out))
     floor = student_loss_floor(cfg)
-    found = [guards.check_flow_collapsed(lines, stage="student", min_flow_px=cfg.guards.min_flow_px)]
+    advice = guards.what_to_try(cfg)
+    found = [guards.check_flow_collapsed(lines, stage="student", min_flow_px=cfg.guards.min_flow_px, advice=advice)]
     if floor is not None:
         found.append(guards.check_loss_not_zero(lines, stage="student", min_loss=cfg.guards.min_student_loss,
-                                                floor=floor))
+                                                floor=floor, advice=advice))
     return found
 
 

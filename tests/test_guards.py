@@ -83,6 +83,33 @@ def test_student_loss_at_the_floor_of_an_exact_copy():
     assert guards.check_loss_not_zero(learning, stage="student", min_loss=0.01, floor=floor) is None
 
 
+def test_the_advice_names_only_what_the_run_did_not_already_do():
+    """what_to_try: the demo on its synthetic scenes (fixed crops, no pre-training, the loss on 4 levels) is told
+    of relative crops and a trained start, not of coarse levels; own frames with the defaults (relative crops and
+    the run's pre-training in effect) are told of neither, but of a longer pre-training; a given init checkpoint and
+    a full-resolution loss change what is named; every advice gives the steps and the rate as they are now."""
+    demo = guards.what_to_try(load_config(preset="demo"))
+    assert "teacher.crop_rule=relative" in demo and "teacher.pretrain=on" in demo
+    assert "teacher.level_weights=" not in demo and "pretrain_steps" not in demo
+    assert "(teacher.steps, now 800)" in demo and "(teacher.optim.lr, now 0.0005)" in demo
+
+    own = load_config(preset="demo", overrides=["train_data=['frames:/data/my-frames']"])
+    advice = guards.what_to_try(own)
+    assert "crop_rule" not in advice and "teacher.pretrain=on" not in advice and "init_checkpoint" not in advice
+    assert "a longer synthetic pre-training (teacher.pretrain_steps, now 800)" in advice
+
+    given = load_config(preset="demo", overrides=["train_data=['frames:/data/my-frames']", "teacher.level_weights=[1.0]",
+                                                  "teacher.init_checkpoint=runs/demo/teachers/t0/model.pt"])
+    advice = guards.what_to_try(given)
+    assert "pretrain" not in advice and "init_checkpoint" not in advice and "crop_rule" not in advice
+    assert f"teacher.level_weights={guards.COARSE_LEVELS}" in advice and advice.startswith("try the photometric")
+
+    pre = guards.what_to_try(own, stage="pretrain")
+    assert "teacher.pretrain_steps, now 800" in pre and "teacher.crop_rule" not in pre
+    assert guards.check_loss_fell(_lines([6.5] * 40), stage="t0", warmup_steps=40, min_drop=0.0,
+                                  advice=advice).message.endswith(advice)
+
+
 def test_act_warns_and_lists_or_stops():
     finding = guards.Finding("teachers: t0", "flow_collapsed", 0.01, "teachers: t0: the flow collapsed")
     said = []
@@ -117,6 +144,7 @@ def test_a_tiny_run_that_learns_nothing_is_named_in_the_log_and_the_report():
             ("student", "flow_collapsed")} <= found, found
     assert "degenerate training: pseudo-labels: the teachers' flow on the training frames is near zero" in \
         proc.stdout + proc.stderr
+    assert "(teacher.optim.lr, now 1e-12)" in proc.stdout + proc.stderr  # the advice is the run's own
     assert "## Warnings: degenerate training" in (run_dir / "report.md").read_text()
 
 

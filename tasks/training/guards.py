@@ -13,7 +13,8 @@ finished run checks again at no cost:
 - student: its flow collapsed (:func:`check_flow_collapsed`), or its smoothed loss ends at the floor of an exact
   copy of its labels (:func:`check_loss_not_zero`; ψ(0) > 0 makes that floor 4·0.01^0.4 ≈ 0.63, not 0).
 
-Thresholds and the action (``warn`` or ``stop``) are the config's ``guards`` section.
+Thresholds and the action (``warn`` or ``stop``) are the config's ``guards`` section. Each message ends with what to
+try; the driver passes :func:`what_to_try` of the run's config, which names only what the run did not already do.
 """
 
 from __future__ import annotations
@@ -21,13 +22,43 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+from ..config import Config, level_weights_key
 from ..errors import DistillFlowError
+from .resolve import pretrain_on, real_data
 
-#: what to try when the teachers do not learn on the user's data
+#: the coarse levels that get the demo's short teachers off zero flow (docs/results.md, "Learning per CPU-minute")
+COARSE_LEVELS = [1.0, 0.5, 0.25, 0.125]
+
+#: what to try when the teachers do not learn on the user's data, for a caller without the run's config
 TRY_TEACHERS = ("try crops sized for your frames (teacher.crop_rule=relative: 40 % of each side), starting the "
                 "teachers from a trained model (teacher.pretrain=on, the run's synthetic pre-training, or "
-                "teacher.init_checkpoint, e.g. the demo's RUN/teachers/t0), more steps (teacher.steps) or another "
-                "learning rate (teacher.optim.lr)")
+                "teacher.init_checkpoint, e.g. the demo's RUN/teachers/t0), the photometric loss on coarser levels "
+                f"too (teacher.level_weights={COARSE_LEVELS}), more steps (teacher.steps) or another learning rate "
+                "(teacher.optim.lr)")
+
+
+def what_to_try(cfg: Config, *, stage: str = "teachers") -> str:
+    """The advice of a finding, naming only what the run did not already do: relative crops unless they are in
+    effect, a trained start unless the teachers have one (a longer pre-training when they start from the run's own),
+    coarse levels unless the loss has them, then more steps and another learning rate with their values now.
+    ``stage="pretrain"``: the synthetic pre-training's own steps and data."""
+    t = cfg.teacher
+    if stage == "pretrain":
+        return (f"try more pre-training steps (teacher.pretrain_steps, now {t.pretrain_steps}) or other pre-training "
+                f"data (teacher.pretrain_data, now {t.pretrain_data!r}), or no pre-training (teacher.pretrain=off)")
+    tries = []
+    if not (t.crop_rule == "relative" or (t.crop_rule == "auto" and real_data(cfg.train_data))):
+        tries.append("crops sized for your frames (teacher.crop_rule=relative: 40 % of each side)")
+    if pretrain_on(cfg):
+        tries.append(f"a longer synthetic pre-training (teacher.pretrain_steps, now {t.pretrain_steps})")
+    elif not t.init_checkpoint:
+        tries.append("starting the teachers from a trained model (teacher.pretrain=on, the run's synthetic "
+                     "pre-training, or teacher.init_checkpoint, e.g. the demo's RUN/teachers/t0)")
+    if len(level_weights_key(t.level_weights)) == 1:
+        tries.append(f"the photometric loss on coarser levels too (teacher.level_weights={COARSE_LEVELS})")
+    tries.append(f"more steps (teacher.steps, now {t.steps})")
+    tries.append(f"another learning rate (teacher.optim.lr, now {t.optim.lr:g})")
+    return "try " + ", ".join(tries[:-1]) + " or " + tries[-1]
 
 
 class DegenerateTrainingError(DistillFlowError):
@@ -59,7 +90,7 @@ def _losses(lines: Sequence[dict], key: str = "loss_ema") -> list[tuple[int, flo
 
 
 def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min_drop: float,
-                    min_points: int = 10) -> Finding | None:
+                    min_points: int = 10, advice: str = TRY_TEACHERS) -> Finding | None:
     """A teacher whose loss fell by no more than ``min_drop`` (a share) from the first fifth of its warm-up's logged
     steps to the last fifth (means of the raw step losses: the photometric loss on all pixels, Lpho without the
     occlusion mask, the same objective throughout the warm-up) has not learnt. Needs ``min_points`` logged steps in
@@ -76,10 +107,11 @@ def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min
     return Finding(stage, "loss_fell", drop,
                    f"{stage}: the loss did not fall during the warm-up ({first:.4f} over its first logged steps → "
                    f"{last:.4f} by step {points[-1][0]}, {100 * drop:+.1f} %, not more than guards.min_loss_drop = "
-                   f"{100 * min_drop:g} %): the teacher is not learning on this data; {TRY_TEACHERS}")
+                   f"{100 * min_drop:g} %): the teacher is not learning on this data; {advice}")
 
 
-def check_label_flow(shards: Sequence[dict], *, stage: str, min_flow_px: float) -> Finding | None:
+def check_label_flow(shards: Sequence[dict], *, stage: str, min_flow_px: float,
+                     advice: str = TRY_TEACHERS) -> Finding | None:
     """The ensemble's mean flow magnitude over the training frames (the manifest's per-shard ``flow_px``, weighted
     by rows) below ``min_flow_px``: the teachers predict no motion, and a student of these labels learns none."""
     rows = [(s["rows"], s["flow_px"]) for s in shards if "flow_px" in s and s.get("rows")]
@@ -92,10 +124,11 @@ def check_label_flow(shards: Sequence[dict], *, stage: str, min_flow_px: float) 
                    f"{stage}: the teachers' flow on the training frames is near zero (mean |flow| {mean:.3f} px over "
                    f"{sum(n for n, _ in rows)} pairs, below guards.min_flow_px = {min_flow_px}): the pseudo-labels "
                    f"say nothing moves, and a student trained on them learns a zero-flow model. Unless your frames "
-                   f"really are still, {TRY_TEACHERS}")
+                   f"really are still, {advice}")
 
 
-def check_confident_share(shards: Sequence[dict], *, stage: str, margin: float) -> Finding | None:
+def check_confident_share(shards: Sequence[dict], *, stage: str, margin: float,
+                          advice: str = TRY_TEACHERS) -> Finding | None:
     """The confident share of the pseudo-labels (mean of the fw-bw confidence M = 1 − O) at most ``margin`` or at
     least 1 − ``margin``: every pixel occluded, or none (a zero flow passes the fw-bw check everywhere)."""
     rows = [(s["rows"], s["confident_fw"]) for s in shards if "confident_fw" in s and s.get("rows")]
@@ -109,10 +142,11 @@ def check_confident_share(shards: Sequence[dict], *, stage: str, margin: float) 
     return Finding(stage, "confident_share", share,
                    f"{stage}: {100 * share:.2f} % of the pseudo-label pixels are confident: {why}, so the labels "
                    f"carry no occlusion information (expected a share strictly between {100 * margin:g} % and "
-                   f"{100 * (1 - margin):g} %, guards.confident_margin); {TRY_TEACHERS}")
+                   f"{100 * (1 - margin):g} %, guards.confident_margin); {advice}")
 
 
-def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: float) -> Finding | None:
+def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: float,
+                         advice: str = TRY_TEACHERS) -> Finding | None:
     """A model whose mean |flow| on its training batches (the ``flow_px`` term of its metrics, the mean of the last
     fifth of the logged steps) is below ``min_flow_px`` predicts no motion on the training frames."""
     points = [(int(ln["step"]), float(ln["terms"]["flow_px"])) for ln in lines
@@ -126,11 +160,11 @@ def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: floa
     return Finding(stage, "flow_collapsed", mean,
                    f"{stage}: the flow collapsed to (near) zero on the training frames (mean |flow| {mean:.3f} px over "
                    f"the last logged steps, up to step {tail[-1][0]}, below guards.min_flow_px = {min_flow_px}). "
-                   f"Unless your frames really are still, {TRY_TEACHERS}")
+                   f"Unless your frames really are still, {advice}")
 
 
-def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float,
-                        floor: float = 0.0) -> Finding | None:
+def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float, floor: float = 0.0,
+                        advice: str = TRY_TEACHERS) -> Finding | None:
     """A student whose smoothed loss ends within ``min_loss`` of its ``floor`` (the loss of an exact copy of its
     targets: ψ(0) = 0.01^0.4 per term, :func:`tasks.training.stages.student_loss_floor`) reproduces them exactly: with
     pseudo-labels that happens when they are (near) zero flow, and the model then predicts none."""
@@ -144,7 +178,7 @@ def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float,
                    f"{stage}: the loss ended at {last:.5f} by step {step}, {last - floor:.2e} above the floor of an "
                    f"exact copy of its targets ({floor:.4f}; guards.min_student_loss = {min_loss:g}): the model "
                    f"reproduces its pseudo-labels exactly, which labels of (near) zero flow allow — see the labels' "
-                   f"warnings; {TRY_TEACHERS}")
+                   f"warnings; {advice}")
 
 
 def act(findings: Sequence[Finding], *, on_degenerate: str, warn) -> list[dict]:
