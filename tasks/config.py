@@ -479,7 +479,7 @@ def _preset_tiny() -> dict:
 
 
 def _preset_demo() -> dict:
-    """About 13 minutes on 2 idle CPU cores (teachers ~6.3 min in parallel, labels ~0.8, student ~5.6, eval).
+    """About 14 minutes on 2 idle CPU cores (teachers ~6.8 min in parallel, labels ~0.8, student ~6.2, eval).
 
     Steps were chosen for the time bound (15 minutes): each stage's steps are what the 4-level network trains in the
     minutes the 6-level one took for 600 teacher and 1000 student steps. The transformations
@@ -496,9 +496,12 @@ def _preset_demo() -> dict:
         "model": {"width": 0.5, "levels": 4},
         # the ensemble is the last 5 checkpoints of each teacher: every 20 steps they span the last 10 % of the
         # 800-step schedule. The losses on 4 levels are what gets a teacher off zero flow within these steps
-        # (full-resolution-only teachers of some seeds stay at zero flow; "Learning per CPU-minute")
+        # (full-resolution-only teachers of some seeds stay at zero flow); they are kept through a long all-pixel
+        # warm-up (600 steps), and the occlusion-aware phase after it is on the full-resolution flow, where the
+        # coarse levels no longer average occluded pixels with their neighbours ("Learning per CPU-minute")
         "teacher": {"steps": 800, "batch_size": 4, "crop": [64, 96], "ckpt_every": 20, "log_every": 10,
-                    "warmup_fraction": 0.4, "optim": {"lr": 5e-4}, "level_weights": [1.0, 0.5, 0.25, 0.125]},
+                    "warmup_fraction": 0.75, "optim": {"lr": 5e-4}, "level_weights": [1.0, 0.5, 0.25, 0.125],
+                    "level_weights_after_warmup": [1.0]},
         "labels": {"shard_size": 25},
         # one cycle peaking at 2e-3 learns faster than a constant 5e-4 (the supervised bound: 2.27 -> 2.17 in the
         # same minutes) and ends annealed

@@ -43,7 +43,7 @@ def pretrain_on(cfg: Config) -> bool:
 
 def pretrain_config(cfg: Config) -> Config:
     """The config of the synthetic pre-training: the demo preset's teacher recipe (its t0: 64×96 crops, batch 4,
-    lr 5e-4, warm-up 0.4) for ``teacher.pretrain_steps`` steps on ``teacher.pretrain_data``, one teacher from the
+    lr 5e-4, a warm-up of 0.75 on 4 levels, then full resolution) for ``teacher.pretrain_steps`` steps on ``teacher.pretrain_data``, one teacher from the
     seeded random init of teacher 0, with this run's network, seed and the teachers' resources."""
     t = cfg.teacher
     data = to_dict(cfg)
