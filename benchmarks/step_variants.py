@@ -19,12 +19,22 @@ from typing import Callable
 
 import torch
 
+from ..tasks.config import PRESETS
 from ..tasks.training.stages import TeacherObjective
 from . import train_step
 from .harness import median, paired_ratio
 
-#: the demo's teacher step: 64×96 crops, batch 4, width 0.5, 4 pyramid levels (the preset's)
-DEMO = {"size": (64, 96), "batch": 4, "width": 0.5, "levels": 4}
+
+def _demo_step() -> dict:
+    """The demo preset's teacher step: its crop, batch, width and pyramid levels."""
+    preset = PRESETS["demo"]()
+    teacher, model = preset["teacher"], preset["model"]
+    return {"size": tuple(teacher["crop"]), "batch": teacher["batch_size"], "width": model["width"],
+            "levels": model["levels"]}
+
+
+#: the demo's teacher step (64×96 crops, batch 4, width 0.5, 4 pyramid levels today)
+DEMO = _demo_step()
 VARIANTS = ("width0.25", "width0.375", "compile-network", "compile-loss")
 
 

@@ -22,12 +22,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-from ..config import Config, level_weights_key
+from ..config import PRESETS, Config, level_weights_key
 from ..errors import DistillFlowError
-from .resolve import pretrain_on, real_data
+from .resolve import pretrain_on, real_data, relative_crops
 
-#: the coarse levels that get the demo's short teachers off zero flow (docs/results.md, "Learning per CPU-minute")
-COARSE_LEVELS = [1.0, 0.5, 0.25, 0.125]
+#: the coarse levels that get the demo's short teachers off zero flow, the demo preset's (docs/results.md, "Learning
+#: per CPU-minute")
+COARSE_LEVELS = PRESETS["demo"]()["teacher"]["level_weights"]
 
 #: what to try when the teachers do not learn on the user's data, for a caller without the run's config
 TRY_TEACHERS = ("try crops sized for your frames (teacher.crop_rule=relative: 40 % of each side), starting the "
@@ -47,7 +48,7 @@ def what_to_try(cfg: Config, *, stage: str = "teachers") -> str:
         return (f"try more pre-training steps (teacher.pretrain_steps, now {t.pretrain_steps}) or other pre-training "
                 f"data (teacher.pretrain_data, now {t.pretrain_data!r}), or no pre-training (teacher.pretrain=off)")
     tries = []
-    if not (t.crop_rule == "relative" or (t.crop_rule == "auto" and real_data(cfg.train_data))):
+    if not relative_crops(t.crop_rule, real=real_data(cfg.train_data)):
         tries.append("crops sized for your frames (teacher.crop_rule=relative: 40 % of each side)")
     if pretrain_on(cfg):
         tries.append(f"a longer synthetic pre-training (teacher.pretrain_steps, now {t.pretrain_steps})")

@@ -32,6 +32,11 @@ def real_data(specs: Sequence[str]) -> bool:
     return any(parse_spec(s).kind != "synthetic" for s in specs)
 
 
+def relative_crops(rule: str, *, real: bool) -> bool:
+    """Whether a stage's ``crop_rule`` gives crops relative to the frames: relative, or auto on real frames."""
+    return rule == "relative" or (rule == "auto" and real)
+
+
 def pretrain_on(cfg: Config) -> bool:
     """Whether the teachers start from the run's synthetic pre-training (``teacher.pretrain``; auto: on for real
     training frames when no ``teacher.init_checkpoint`` is given)."""
@@ -145,7 +150,7 @@ def resolve(cfg: Config, *, given: Mapping[str, str] | None = None, frame: tuple
         stage = getattr(cfg, name)
         keys = {k: f"{name}.{k}" for k in CROP_KEYS}
         source = {k: given.get(key, f"preset {cfg.preset}") for k, key in keys.items()}
-        if stage.crop_rule == "fixed" or (stage.crop_rule == "auto" and not real):
+        if not relative_crops(stage.crop_rule, real=real):
             why = "crop_rule fixed" if stage.crop_rule == "fixed" else "crop_rule auto: synthetic data"
             decisions += [Decision(key, getattr(stage, k), f"{source[k]}; {why}") for k, key in keys.items()]
             continue
