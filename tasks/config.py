@@ -411,7 +411,9 @@ class GuardConfig:
     #: a teacher whose loss fell by no more than this share during its warm-up (means of the first and last fifth of
     #: its logged warm-up steps; judged with at least 10 of them) is not learning. 0 flags a flat or rising loss
     #: only: census losses fall a few % at most in a short warm-up even when the flow is learnt (the flow guard,
-    #: min_flow_px, is the sharper test)
+    #: min_flow_px, is the sharper test). Teachers with a trained start (teacher.init_checkpoint or the run's
+    #: pre-training) are judged otherwise: their loss may stay flat while the flow adapts, so only a warm-up loss whose
+    #: fitted slope is more than 3 standard errors above zero is named (guards.RISE_T)
     min_loss_drop: float = 0.0
     #: mean |flow| in pixels of the ensemble's pseudo-labels over the training frames below which the teachers
     #: predict no motion (a zero-flow model would follow)

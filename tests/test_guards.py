@@ -48,6 +48,47 @@ def test_loss_fell_flags_a_flat_or_rising_warmup_and_not_a_falling_one():
     assert guards.check_loss_fell(lines, stage="t0", warmup_steps=40, min_drop=0.0) is None
 
 
+#: the warm-up losses (steps 10..120, every 10th logged) of a teacher started from the demo's t0 on the Middlebury dev
+#: frames (docs/results.md, the recipe at e0ec7df, seed 1): noise of about ±1 around a flat line, and that teacher
+#: ended the best of its run (EPE-all 0.912; its ensemble 0.956)
+TRAINED_START_WARMUP = [10.55, 9.6, 11.82, 10.06, 10.47, 11.0, 9.02, 10.99, 10.34, 9.9, 11.84, 9.22]
+
+
+def _every_10th(losses) -> list[dict]:
+    lines = _lines(losses)
+    for line in lines:
+        line["step"] *= 10
+    return lines
+
+
+def test_a_trained_start_is_named_only_when_its_loss_rises_beyond_its_noise():
+    flat = _every_10th(TRAINED_START_WARMUP)
+    # from a random init this warm-up did not learn: last fifth 10.53 against first fifth 10.07
+    assert guards.check_loss_fell(flat, stage="t0", warmup_steps=120, min_drop=0.0) is not None
+    assert guards.check_loss_fell(flat, stage="t0", warmup_steps=120, min_drop=0.0, trained_start=True) is None
+    rng = np.random.default_rng(1)
+    for noise in (0.3, 1.0):  # flat with noise, or falling: never named
+        level = 10.0 + noise * rng.standard_normal(40)
+        assert guards.check_loss_fell(_lines(level), stage="t0", warmup_steps=40, min_drop=0.0,
+                                      trained_start=True) is None
+        assert guards.check_loss_fell(_lines(level - np.linspace(0, 2, 40)), stage="t0", warmup_steps=40,
+                                      min_drop=0.0, trained_start=True) is None
+    rising = 10.0 + np.linspace(0.0, 2.0, 40) + 0.3 * rng.standard_normal(40)
+    found = guards.check_loss_fell(_lines(rising), stage="teachers: t1", warmup_steps=40, min_drop=0.0,
+                                   trained_start=True, advice="try X")
+    assert found is not None and found.guard == "loss_fell" and found.value < -0.15
+    assert found.message.startswith("teachers: t1: the loss rose during the warm-up from the teachers' trained start")
+    assert found.message.endswith("try X")
+    # the slope's standard error: the same rise under noise ten times larger is not named
+    noisy = 10.0 + np.linspace(0.0, 2.0, 40) + 3.0 * rng.standard_normal(40)
+    assert guards.check_loss_fell(_lines(noisy), stage="t0", warmup_steps=40, min_drop=0.0, trained_start=True) is None
+    # a noiseless rise is named, a noiseless flat line is not
+    assert guards.check_loss_fell(_lines(np.linspace(6.0, 7.0, 20)), stage="t0", warmup_steps=20, min_drop=0.0,
+                                  trained_start=True) is not None
+    assert guards.check_loss_fell(_lines([6.5] * 20), stage="t0", warmup_steps=20, min_drop=0.0,
+                                  trained_start=True) is None
+
+
 def test_flow_collapsed_reads_the_last_fifth_of_the_logged_flow():
     collapsed = _lines([6.0] * 20, flow_px=[3.0] * 10 + [0.01] * 10)
     found = guards.check_flow_collapsed(collapsed, stage="student", min_flow_px=0.1)

@@ -6,8 +6,8 @@ the student copies them and its loss reaches 0 — a zero-flow model, reported o
 reads what the stage already left (``metrics.jsonl``, the label manifest's per-shard statistics), so a rerun of a
 finished run checks again at no cost:
 
-- teachers: the smoothed loss did not fall during the warm-up (:func:`check_loss_fell`), or their flow on the
-  training frames collapsed to (near) zero (:func:`check_flow_collapsed`);
+- teachers: the loss did not fall during the warm-up, or rose from a trained start (:func:`check_loss_fell`), or
+  their flow on the training frames collapsed to (near) zero (:func:`check_flow_collapsed`);
 - labels: the ensemble's flow on the training frames is (near) zero (:func:`check_label_flow`), or the confident
   share of the labels is 0 % or 100 % (:func:`check_confident_share`);
 - student: its flow collapsed (:func:`check_flow_collapsed`), or its smoothed loss ends at the floor of an exact
@@ -91,14 +91,21 @@ def _losses(lines: Sequence[dict], key: str = "loss_ema") -> list[tuple[int, flo
 
 
 def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min_drop: float,
-                    min_points: int = 10, advice: str = TRY_TEACHERS) -> Finding | None:
+                    min_points: int = 10, trained_start: bool = False,
+                    advice: str = TRY_TEACHERS) -> Finding | None:
     """A teacher whose loss fell by no more than ``min_drop`` (a share) from the first fifth of its warm-up's logged
     steps to the last fifth (means of the raw step losses: the photometric loss on all pixels, Lpho without the
     occlusion mask, the same objective throughout the warm-up) has not learnt. Needs ``min_points`` logged steps in
-    the warm-up; fewer are not judged."""
+    the warm-up; fewer are not judged.
+
+    ``trained_start`` (the teachers start from ``teacher.init_checkpoint`` or the run's pre-training): the loss of a
+    trained start may stay flat while the flow adapts, so only a loss that *rises* is named: the slope of a
+    least-squares line through the warm-up's losses more than :data:`RISE_T` standard errors above zero."""
     points = [(s, v) for s, v in _losses(lines, "loss") if s <= warmup_steps]
     if len(points) < min_points:
         return None
+    if trained_start:
+        return _loss_rose(points, stage=stage, advice=advice)
     k = len(points) // 5
     first = sum(v for _, v in points[:k]) / k
     last = sum(v for _, v in points[-k:]) / k
@@ -109,6 +116,33 @@ def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min
                    f"{stage}: the loss did not fall during the warm-up ({first:.4f} over its first logged steps → "
                    f"{last:.4f} by step {points[-1][0]}, {100 * drop:+.1f} %, not more than guards.min_loss_drop = "
                    f"{100 * min_drop:g} %): the teacher is not learning on this data; {advice}")
+
+
+#: how many standard errors above zero the warm-up's loss slope must be for a trained start's loss to count as rising
+RISE_T = 3.0
+
+
+def _loss_rose(points: Sequence[tuple[int, float]], *, stage: str, advice: str) -> Finding | None:
+    """The least-squares slope b of loss against step, t = b / se(b) with se(b)² = Σr² / ((n − 2)·Σ(x − x̄)²);
+    a Finding when t > RISE_T, valued as the fitted rise over the warm-up, a share of the fitted start."""
+    n = len(points)
+    xs, ys = [float(s) for s, _ in points], [v for _, v in points]
+    x_mean, y_mean = sum(xs) / n, sum(ys) / n
+    sxx = sum((x - x_mean) ** 2 for x in xs)
+    if sxx == 0:
+        return None
+    slope = sum((x - x_mean) * (y - y_mean) for x, y in zip(xs, ys)) / sxx
+    residual = sum((y - y_mean - slope * (x - x_mean)) ** 2 for x, y in zip(xs, ys)) / (n - 2)
+    t = slope / (residual / sxx) ** 0.5 if residual > 0 else (float("inf") if slope > 0 else 0.0)
+    if t <= RISE_T:
+        return None
+    start = y_mean + slope * (xs[0] - x_mean)
+    end = y_mean + slope * (xs[-1] - x_mean)
+    rise = (end - start) / abs(start) if start else 0.0
+    return Finding(stage, "loss_fell", -rise,
+                   f"{stage}: the loss rose during the warm-up from the teachers' trained start (fitted {start:.4f} → "
+                   f"{end:.4f} by step {points[-1][0]}, {100 * rise:+.1f} %, a slope {t:.1f} standard errors above "
+                   f"zero): training is moving the teacher away from its start on this data; {advice}")
 
 
 def check_label_flow(shards: Sequence[dict], *, stage: str, min_flow_px: float,
