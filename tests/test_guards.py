@@ -85,8 +85,9 @@ def test_a_trained_start_is_named_only_when_its_loss_rises_beyond_its_noise():
     # a noiseless rise is named, a noiseless flat line is not
     assert guards.check_loss_fell(_lines(np.linspace(6.0, 7.0, 20)), stage="t0", warmup_steps=20, min_drop=0.0,
                                   trained_start=True) is not None
-    assert guards.check_loss_fell(_lines([6.5] * 20), stage="t0", warmup_steps=20, min_drop=0.0,
-                                  trained_start=True) is None
+    for level in (6.5, 6.1, 10.37):  # flat, with the last bits of rounding in the fit
+        assert guards.check_loss_fell(_lines([level] * 20), stage="t0", warmup_steps=20, min_drop=0.0,
+                                      trained_start=True) is None
 
 
 def test_flow_collapsed_reads_the_last_fifth_of_the_logged_flow():

@@ -120,11 +120,13 @@ def check_loss_fell(lines: Sequence[dict], *, stage: str, warmup_steps: int, min
 
 #: how many standard errors above zero the warm-up's loss slope must be for a trained start's loss to count as rising
 RISE_T = 3.0
+#: a fitted rise below this share of the fitted start is not named, however clean (rounding in a flat loss)
+MIN_RISE = 1e-3
 
 
 def _loss_rose(points: Sequence[tuple[int, float]], *, stage: str, advice: str) -> Finding | None:
     """The least-squares slope b of loss against step, t = b / se(b) with se(b)² = Σr² / ((n − 2)·Σ(x − x̄)²);
-    a Finding when t > RISE_T, valued as the fitted rise over the warm-up, a share of the fitted start."""
+    a Finding when t > RISE_T and the fitted rise is at least MIN_RISE, valued as the fitted rise over the warm-up, a share of the fitted start."""
     n = len(points)
     xs, ys = [float(s) for s, _ in points], [v for _, v in points]
     x_mean, y_mean = sum(xs) / n, sum(ys) / n
@@ -134,11 +136,11 @@ def _loss_rose(points: Sequence[tuple[int, float]], *, stage: str, advice: str) 
     slope = sum((x - x_mean) * (y - y_mean) for x, y in zip(xs, ys)) / sxx
     residual = sum((y - y_mean - slope * (x - x_mean)) ** 2 for x, y in zip(xs, ys)) / (n - 2)
     t = slope / (residual / sxx) ** 0.5 if residual > 0 else (float("inf") if slope > 0 else 0.0)
-    if t <= RISE_T:
-        return None
     start = y_mean + slope * (xs[0] - x_mean)
     end = y_mean + slope * (xs[-1] - x_mean)
     rise = (end - start) / abs(start) if start else 0.0
+    if t <= RISE_T or rise < MIN_RISE:
+        return None
     return Finding(stage, "loss_fell", -rise,
                    f"{stage}: the loss rose during the warm-up from the teachers' trained start (fitted {start:.4f} → "
                    f"{end:.4f} by step {points[-1][0]}, {100 * rise:+.1f} %, a slope {t:.1f} standard errors above "
