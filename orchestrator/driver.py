@@ -33,6 +33,7 @@ from ..tasks.training.stages import (
     resolve_real_defaults,  # noqa: F401 (API)
     student_loss_floor,
     teacher_stage_hash,
+    trained_start,
 )
 from . import actors, ddp
 from .members import ensemble_members, members_report, teacher_init, teacher_start
@@ -313,11 +314,11 @@ def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
     info = launched[0]
     warmup = int(round(cfg.teacher.warmup_fraction * cfg.teacher.steps))
     findings, advice = [], guards.what_to_try(cfg)
-    trained_start = bool(cfg.teacher.init_checkpoint) or pretrain_on(cfg)
+    started_trained = trained_start(cfg)
     for i in range(cfg.teacher.count):
         lines, stage = read_metrics(RunFS.open(run.teacher_dir(i))), f"teachers: t{i}"
         findings += [guards.check_loss_fell(lines, stage=stage, warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop,
-                                            trained_start=trained_start, advice=advice),
+                                            trained_start=started_trained, advice=advice),
                      guards.check_flow_collapsed(lines, stage=stage, min_flow_px=cfg.guards.min_flow_px, advice=advice)]
     return _guarded(cfg, board, info, findings)
 

@@ -24,7 +24,7 @@ from typing import Sequence
 
 from ..config import PRESETS, Config, level_weights_key
 from ..errors import DistillFlowError
-from .resolve import pretrain_on, real_data, relative_crops
+from .resolve import pretrain_on, real_data, relative_crops, trained_start
 
 #: the coarse levels that get the demo's short teachers off zero flow, the demo preset's (docs/results.md, "Learning
 #: per CPU-minute")
@@ -52,7 +52,7 @@ def what_to_try(cfg: Config, *, stage: str = "teachers") -> str:
         tries.append("crops sized for your frames (teacher.crop_rule=relative: 40 % of each side)")
     if pretrain_on(cfg):
         tries.append(f"a longer synthetic pre-training (teacher.pretrain_steps, now {t.pretrain_steps})")
-    elif not t.init_checkpoint:
+    elif not trained_start(cfg):
         tries.append("starting the teachers from a trained model (teacher.pretrain=on, the run's synthetic "
                      "pre-training, or teacher.init_checkpoint, e.g. the demo's RUN/teachers/t0)")
     if len(level_weights_key(t.level_weights)) == 1:
@@ -126,7 +126,8 @@ MIN_RISE = 1e-3
 
 def _loss_rose(points: Sequence[tuple[int, float]], *, stage: str, advice: str) -> Finding | None:
     """The least-squares slope b of loss against step, t = b / se(b) with se(b)² = Σr² / ((n − 2)·Σ(x − x̄)²);
-    a Finding when t > RISE_T and the fitted rise is at least MIN_RISE, valued as the fitted rise over the warm-up, a share of the fitted start."""
+    a Finding when t > RISE_T and the fitted rise is at least MIN_RISE, valued as the fitted rise over the warm-up,
+    a share of the fitted start."""
     n = len(points)
     xs, ys = [float(s) for s, _ in points], [v for _, v in points]
     x_mean, y_mean = sum(xs) / n, sum(ys) / n

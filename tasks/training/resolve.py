@@ -46,10 +46,16 @@ def pretrain_on(cfg: Config) -> bool:
     return t.pretrain == "on"
 
 
+def trained_start(cfg: Config) -> bool:
+    """Whether the teachers start from trained weights: ``teacher.init_checkpoint`` or the run's pre-training."""
+    return bool(cfg.teacher.init_checkpoint) or pretrain_on(cfg)
+
+
 def pretrain_config(cfg: Config) -> Config:
     """The config of the synthetic pre-training: the demo preset's teacher recipe (its t0: 64×96 crops, batch 4,
-    lr 5e-4, a warm-up of 0.75 on 4 levels, then full resolution) for ``teacher.pretrain_steps`` steps on ``teacher.pretrain_data``, one teacher from the
-    seeded random init of teacher 0, with this run's network, seed and the teachers' resources."""
+    lr 5e-4, a warm-up of 0.75 on 4 levels, then full resolution) for ``teacher.pretrain_steps`` steps on
+    ``teacher.pretrain_data``, one teacher from the seeded random init of teacher 0, with this run's network, seed
+    and the teachers' resources."""
     t = cfg.teacher
     data = to_dict(cfg)
     data["train_data"] = [t.pretrain_data]

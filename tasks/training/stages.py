@@ -51,6 +51,7 @@ from .resolve import (  # noqa: F401 (the real-frame rules, importable from here
     relative_crop,
     resolve_real_defaults,
     smallest_frame,
+    trained_start,
 )
 from .train import (
     ALONE,
@@ -151,7 +152,7 @@ def teacher_stage_hash(cfg: Config, *, init: str | Path | None = None, index: in
     or the pre-training's final checkpoint, required when it is on; default the configured path of teacher
     ``index``)."""
     base = config_hash(cfg, section="teacher")
-    if not cfg.teacher.init_checkpoint and not pretrain_on(cfg):
+    if not trained_start(cfg):
         return base
     start = init or cfg.teacher.init_checkpoint_of(index)
     if not start:
