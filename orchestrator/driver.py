@@ -320,6 +320,13 @@ def stage_teachers(cfg: Config, run: RunDirectory, board: ProgressBoard) -> dict
         findings += [guards.check_loss_fell(lines, stage=stage, warmup_steps=warmup, min_drop=cfg.guards.min_loss_drop,
                                             trained_start=started_trained, advice=advice),
                      guards.check_flow_collapsed(lines, stage=stage, min_flow_px=cfg.guards.min_flow_px, advice=advice)]
+        phase = guards.occlusion_phase(lines, warmup_steps=warmup)
+        if phase is not None:  # the report's stage table: what the occlusion-aware phase saw
+            info[f"t{i}"].update(occ_checked=round(phase["occluded"], 4), occ_maps_dropped=round(phase["dropped"], 4))
+        if cfg.teacher.occlusion:
+            findings.append(guards.check_occlusion_ran(
+                lines, stage=stage, warmup_steps=warmup, max_dropped=cfg.guards.max_dropped_masks,
+                max_occluded=cfg.teacher.max_occluded, advice=guards.occlusion_advice(cfg)))
     return _guarded(cfg, board, info, findings)
 
 

@@ -424,6 +424,10 @@ class GuardConfig:
     #: a student whose smoothed loss ends within this of the loss of an exact copy of its pseudo-labels (4·ψ(0) ≈ 0.63
     #: for the confidence view) reproduces them exactly, as (near) zero labels allow
     min_student_loss: float = 0.01
+    #: a teacher whose collapse guard (teacher.max_occluded) dropped at least this share of its occlusion maps over
+    #: the logged steps after the warm-up never ran the occlusion-aware phase: its forward and backward flows still
+    #: disagree on most pixels, so every pixel counted as in the warm-up (judged with at least 5 such steps; 1 = off)
+    max_dropped_masks: float = 0.9
 
 
 @dataclass
@@ -833,6 +837,8 @@ def _validate_guards(g: GuardConfig) -> None:
     _check(g.min_flow_px >= 0, "guards.min_flow_px", g.min_flow_px, ">= 0 pixels (0 = off)")
     _check(0 <= g.confident_margin < 0.5, "guards.confident_margin", g.confident_margin, "a share in [0, 0.5)")
     _check(g.min_student_loss >= 0, "guards.min_student_loss", g.min_student_loss, ">= 0 (0 = off)")
+    _check(0 < g.max_dropped_masks <= 1, "guards.max_dropped_masks", g.max_dropped_masks,
+           "a share in (0, 1], e.g. 0.9 (1 = off)")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -152,6 +152,39 @@ def test_the_advice_names_only_what_the_run_did_not_already_do():
                                   advice=advice).message.endswith(advice)
 
 
+def _occlusion_lines(dropped, *, occluded=0.7, first=1) -> list[dict]:
+    """metrics.jsonl lines from step ``first`` on, one per value of the occ_dropped term."""
+    return [{"step": first + i, "loss": 1.0, "terms": {"occ_dropped": float(d), "occ_fraction": occluded}}
+            for i, d in enumerate(dropped)]
+
+
+def test_occlusion_phase_is_named_when_the_collapse_guard_dropped_nearly_every_mask():
+    warm = _occlusion_lines([1.0] * 30)  # the warm-up's masks do not count: they are not applied there
+    dropped = warm + _occlusion_lines([1.0] * 8 + [0.5, 1.0], first=31)  # 95 % of the maps after it
+    found = guards.check_occlusion_ran(dropped, stage="teachers: t1", warmup_steps=30, max_dropped=0.9,
+                                       max_occluded=0.5, advice="try X")
+    assert found is not None and found.guard == "occlusion_dropped" and found.value == pytest.approx(0.95)
+    assert "the occlusion-aware phase did not run" in found.message and "70 %" in found.message
+    assert "teacher.max_occluded = 0.5" in found.message and found.message.endswith("try X")
+    half = warm + _occlusion_lines([1.0, 0.0] * 5, first=31)
+    assert guards.check_occlusion_ran(half, stage="t1", warmup_steps=30, max_dropped=0.9, max_occluded=0.5) is None
+    assert guards.check_occlusion_ran(dropped, stage="t1", warmup_steps=30, max_dropped=1.0, max_occluded=0.5) is None
+    # too few steps after the warm-up, or metrics without the term (runs before it was logged): not judged
+    assert guards.check_occlusion_ran(warm + dropped[30:33], stage="t1", warmup_steps=30, max_dropped=0.9,
+                                      max_occluded=0.5) is None
+    assert guards.occlusion_phase(_lines([1.0] * 40), warmup_steps=30) is None
+    phase = guards.occlusion_phase(dropped, warmup_steps=30)
+    assert (phase["steps"], phase["first"], phase["last"]) == (10, 31, 40)
+    assert phase["occluded"] == pytest.approx(0.7) and phase["dropped"] == pytest.approx(0.95)
+
+
+def test_the_occlusion_advice_names_the_runs_values():
+    cfg = load_config(preset="demo", overrides=["teacher.steps=640"])
+    advice = guards.occlusion_advice(cfg)
+    assert "teacher.steps, now 640" in advice and "teacher.warmup_fraction, now 0.75" in advice
+    assert "teacher.optim.schedule, now constant" in advice and "teacher.max_occluded=1" in advice
+
+
 def test_act_warns_and_lists_or_stops():
     finding = guards.Finding("teachers: t0", "flow_collapsed", 0.01, "teachers: t0: the flow collapsed")
     said = []
@@ -188,6 +221,9 @@ def test_a_tiny_run_that_learns_nothing_is_named_in_the_log_and_the_report():
         proc.stdout + proc.stderr
     assert "(teacher.optim.lr, now 1e-12)" in proc.stdout + proc.stderr  # the advice is the run's own
     assert "## Warnings: degenerate training" in (run_dir / "report.md").read_text()
+    # a frozen teacher's (near) zero flows agree with themselves: its occlusion masks were checked and applied
+    t0 = report["stages"]["teachers"]["t0"]
+    assert t0["occ_maps_dropped"] == 0.0 and t0["occ_checked"] < 0.05, t0
 
 
 @pytest.mark.slow

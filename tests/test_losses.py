@@ -451,6 +451,25 @@ def test_collapse_guard_drops_the_mask_of_an_all_occluded_sample():
     assert torch.allclose(guarded_loss, warmup)
 
 
+def test_the_logged_occlusion_share_is_the_checks_and_the_dropped_masks_are_counted():
+    from distillflow.tasks.method.losses import multiscale_teacher_loss, teacher_loss
+
+    g = torch.Generator().manual_seed(0)
+    img1, img2 = torch.rand(2, 3, 16, 20, generator=g), torch.rand(2, 3, 16, 20, generator=g)
+    # sample 0: fw = bw = +3 px disagree everywhere (all occluded, its masks dropped); sample 1: zero flows agree
+    flow = torch.zeros(2, 2, 16, 20)
+    flow[0] = 3.0
+    _, terms = teacher_loss(img1, img2, flow, flow)
+    assert float(terms["occ_fraction"]) == pytest.approx(0.5)  # the check's share, not the guarded maps' (0)
+    assert float(terms["occ_dropped"]) == pytest.approx(0.5)   # 2 of the 4 maps (both directions of sample 0)
+    assert float(terms["occ_fw"].sum()) == 0.0                 # what the loss applied
+    _, unguarded = teacher_loss(img1, img2, flow, flow, max_occluded=None)
+    assert float(unguarded["occ_dropped"]) == 0.0 and float(unguarded["occ_fraction"]) == pytest.approx(0.5)
+    pyramid = [flow, flow[:, :, ::2, ::2] / 2]
+    _, ms = multiscale_teacher_loss(img1, img2, pyramid, pyramid, weights=(1.0, 0.5))
+    assert float(ms["occ_fraction"]) == pytest.approx(0.5) and float(ms["occ_dropped"]) == pytest.approx(0.5)
+
+
 def test_brightness_ssim_is_the_sum_of_both_losses():
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(1, 3, 12, 14, generator=g), torch.rand(1, 3, 12, 14, generator=g)

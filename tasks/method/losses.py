@@ -322,10 +322,26 @@ def guard_collapse(occ: torch.Tensor, max_occluded: float | None) -> torch.Tenso
     avoids it with a long warm-up (200k of 800k iterations); on short CPU schedules the flows are not yet
     consistent when the masks switch on, so the mask of such a sample is dropped instead. None disables the guard.
     """
+    return torch.where(dropped_masks(occ, max_occluded).view(-1, 1, 1, 1), torch.zeros_like(occ), occ)
+
+
+def dropped_masks(occ: torch.Tensor, max_occluded: float | None) -> torch.Tensor:
+    """B bools: which samples of a B×1×H×W occlusion map :func:`guard_collapse` drops (occluded share above
+    ``max_occluded``; none when it is None)."""
     if max_occluded is None:
-        return occ
-    share = occ.flatten(1).mean(dim=1).view(-1, 1, 1, 1)
-    return torch.where(share > max_occluded, torch.zeros_like(occ), occ)
+        return torch.zeros(occ.shape[0], dtype=torch.bool, device=occ.device)
+    return occ.flatten(1).mean(dim=1) > max_occluded
+
+
+def guarded_occlusion(flow_fw: torch.Tensor, flow_bw: torch.Tensor, *, alpha1: float, alpha2: float,
+                      max_occluded: float | None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """The fw-bw check's maps after the collapse guard → (occ_fw, occ_bw, terms). ``terms``: occ_fraction, the
+    share the check calls occluded (before the guard: a dropped mask does not read as "nothing occluded"), and
+    occ_dropped, the share of the batch's maps (both directions) the guard dropped, whose pixels all count."""
+    raw_fw, raw_bw = fb_occlusion(flow_fw, flow_bw, alpha1=alpha1, alpha2=alpha2)
+    dropped = torch.cat([dropped_masks(raw_fw, max_occluded), dropped_masks(raw_bw, max_occluded)])
+    terms = {"occ_fraction": 0.5 * (raw_fw.mean() + raw_bw.mean()), "occ_dropped": dropped.float().mean()}
+    return guard_collapse(raw_fw, max_occluded), guard_collapse(raw_bw, max_occluded), terms
 
 
 def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, flow_bw: torch.Tensor, *,
@@ -340,8 +356,9 @@ def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, 
     Lsmo = Lsmo(wf, I1) + Lsmo(wb, I2). Flows are B×2×H×W at the images' resolution. ``use_occlusion=False``
     is the warm-up: the photometric loss runs on all pixels (occlusion maps are still computed, for logging).
     ``occ`` = (occ_fw, occ_bw) overrides the fw-bw check (used by the multi-scale loss). ``terms`` holds
-    detached tensors: total, photometric, photo_fw, photo_bw, smoothness, occ_fw, occ_bw (B×1×H×W),
-    occ_fraction. ``global_batch``: the data-parallel step (the masked means over the global batch).
+    detached tensors: total, photometric, photo_fw, photo_bw, smoothness, occ_fw, occ_bw (B×1×H×W, after the
+    collapse guard), occ_fraction and occ_dropped (:func:`guarded_occlusion`; with ``occ`` given, occ_fraction of
+    those maps). ``global_batch``: the data-parallel step (the masked means over the global batch).
     """
     check_photometric_kind(photometric)
     _check_4d("img1", img1, 3)
@@ -352,12 +369,13 @@ def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, 
     if flow_bw.shape != flow_fw.shape:
         raise ValueError(f"flow_bw must have the shape of flow_fw {tuple(flow_fw.shape)}, got {tuple(flow_bw.shape)}")
     if occ is None:
-        occ_fw, occ_bw = fb_occlusion(flow_fw, flow_bw, alpha1=alpha1, alpha2=alpha2)
-        occ_fw, occ_bw = guard_collapse(occ_fw, max_occluded), guard_collapse(occ_bw, max_occluded)
+        occ_fw, occ_bw, occ_terms = guarded_occlusion(flow_fw, flow_bw, alpha1=alpha1, alpha2=alpha2,
+                                                      max_occluded=max_occluded)
     else:
         occ_fw, occ_bw = (o.detach() for o in occ)
         _check_mask("occ_fw", occ_fw, flow_fw)
         _check_mask("occ_bw", occ_bw, flow_fw)
+        occ_terms = {"occ_fraction": 0.5 * (occ_fw.mean() + occ_bw.mean())}
     if use_occlusion:
         mask_fw, mask_bw = confidence(occ_fw), confidence(occ_bw)
     else:
@@ -372,7 +390,7 @@ def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, 
     terms = {
         "total": total.detach(), "photometric": l_pho.detach(), "photo_fw": photo_fw.detach(),
         "photo_bw": photo_bw.detach(), "smoothness": l_smo.detach(), "occ_fw": occ_fw, "occ_bw": occ_bw,
-        "occ_fraction": 0.5 * (occ_fw.mean() + occ_bw.mean()),
+        **occ_terms,
     }
     return total, terms
 
@@ -406,7 +424,8 @@ def multiscale_teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flows_fw: Se
     coarse level, where the 3-pixel border is most of the image, only adds noise). The occlusion maps come from
     the fw-bw check on the finest flows (as DDFlow, on full-resolution flow) and are area-downsampled to the
     coarser levels (occluded where ≥ half the area is). ``terms``: total, photometric, smoothness (weighted sums),
-    level<k> (each level's unweighted L1), occ_fw, occ_bw (finest), occ_fraction.
+    level<k> (each level's unweighted L1), occ_fw, occ_bw (finest, after the collapse guard), occ_fraction and
+    occ_dropped (:func:`guarded_occlusion`).
     """
     if len(flows_fw) == 0 or len(flows_fw) != len(flows_bw):
         raise ValueError(f"need the same non-zero number of forward and backward flows, got "
@@ -414,8 +433,8 @@ def multiscale_teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flows_fw: Se
     ws = _check_weights(weights)
     _check_4d("img1", img1, 3)
     _check_same_hw("flows_fw[0]", flows_fw[0], "img1", img1)
-    occ_fw, occ_bw = fb_occlusion(flows_fw[0], flows_bw[0], alpha1=alpha1, alpha2=alpha2)
-    occ_fw, occ_bw = guard_collapse(occ_fw, max_occluded), guard_collapse(occ_bw, max_occluded)
+    occ_fw, occ_bw, occ_terms = guarded_occlusion(flows_fw[0], flows_bw[0], alpha1=alpha1, alpha2=alpha2,
+                                                  max_occluded=max_occluded)
     total = img1.new_zeros(())
     terms: dict = {"photometric": img1.new_zeros(()), "smoothness": img1.new_zeros(())}
     for k, (ffw, fbw) in enumerate(zip(flows_fw, flows_bw)):
@@ -436,6 +455,5 @@ def multiscale_teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flows_fw: Se
         terms["photometric"] = terms["photometric"] + w * terms_k["photometric"]
         terms["smoothness"] = terms["smoothness"] + w * terms_k["smoothness"]
         terms[f"level{k}"] = terms_k["total"]
-    terms.update(total=total.detach(), occ_fw=occ_fw, occ_bw=occ_bw,
-                 occ_fraction=0.5 * (occ_fw.mean() + occ_bw.mean()))
+    terms.update(total=total.detach(), occ_fw=occ_fw, occ_bw=occ_bw, **occ_terms)
     return total, terms

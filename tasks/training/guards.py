@@ -6,8 +6,9 @@ the student copies them and its loss reaches 0 — a zero-flow model, reported o
 reads what the stage already left (``metrics.jsonl``, the label manifest's per-shard statistics), so a rerun of a
 finished run checks again at no cost:
 
-- teachers: the loss did not fall during the warm-up, or rose from a trained start (:func:`check_loss_fell`), or
-  their flow on the training frames collapsed to (near) zero (:func:`check_flow_collapsed`);
+- teachers: the loss did not fall during the warm-up, or rose from a trained start (:func:`check_loss_fell`),
+  their flow on the training frames collapsed to (near) zero (:func:`check_flow_collapsed`), or the occlusion-aware
+  phase did not run because the collapse guard dropped (nearly) every occlusion map (:func:`check_occlusion_ran`);
 - labels: the ensemble's flow on the training frames is (near) zero (:func:`check_label_flow`), or the confident
   share of the labels is 0 % or 100 % (:func:`check_confident_share`);
 - student: its flow collapsed (:func:`check_flow_collapsed`), or its smoothed loss ends at the floor of an exact
@@ -199,6 +200,48 @@ def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: floa
                    f"{stage}: the flow collapsed to (near) zero on the training frames (mean |flow| {mean:.3f} px over "
                    f"the last logged steps, up to step {tail[-1][0]}, below guards.min_flow_px = {min_flow_px}). "
                    f"Unless your frames really are still, {advice}")
+
+
+def occlusion_advice(cfg: Config) -> str:
+    """What to try when the teachers' occlusion-aware phase did not run, with the run's values."""
+    t = cfg.teacher
+    return (f"try more steps (teacher.steps, now {t.steps}) or a longer warm-up on all pixels "
+            f"(teacher.warmup_fraction, now {t.warmup_fraction:g}) so the flows agree before the masks switch on, a "
+            f"learning rate that decays by the end (teacher.optim.schedule, now {t.optim.schedule}), or "
+            f"teacher.max_occluded=1 to apply every mask as the paper does (on short schedules it risks the "
+            f"all-occluded collapse the guard is there for)")
+
+
+def occlusion_phase(lines: Sequence[dict], *, warmup_steps: int) -> dict | None:
+    """A teacher's occlusion-aware phase as its metrics saw it, over the logged steps after the warm-up: ``steps``
+    (how many, first and last), ``occluded`` (mean share the fw-bw check called occluded, the ``occ_fraction`` term)
+    and ``dropped`` (mean share of the occlusion maps the collapse guard dropped, ``occ_dropped``); None without
+    such lines (metrics written before these terms were logged, or no step after the warm-up logged)."""
+    points = [(int(ln["step"]), float(ln["terms"]["occ_dropped"]), float(ln["terms"].get("occ_fraction", "nan")))
+              for ln in lines if int(ln.get("step", 0)) > warmup_steps and isinstance(ln.get("terms"), dict)
+              and isinstance(ln["terms"].get("occ_dropped"), (int, float))]
+    if not points:
+        return None
+    return {"steps": len(points), "first": points[0][0], "last": points[-1][0],
+            "occluded": sum(o for _, _, o in points) / len(points),
+            "dropped": sum(d for _, d, _ in points) / len(points)}
+
+
+def check_occlusion_ran(lines: Sequence[dict], *, stage: str, warmup_steps: int, max_dropped: float,
+                        max_occluded: float, min_points: int = 5, advice: str = "") -> Finding | None:
+    """A teacher whose collapse guard dropped at least ``max_dropped`` of its occlusion maps after the warm-up
+    (:func:`occlusion_phase`) trained on every pixel throughout: the occlusion-aware phase of the method did not run.
+    Fewer than ``min_points`` such logged steps, or ``max_dropped`` ≥ 1, are not judged."""
+    phase = occlusion_phase(lines, warmup_steps=warmup_steps)
+    if max_dropped >= 1 or phase is None or phase["steps"] < min_points or phase["dropped"] < max_dropped:
+        return None
+    return Finding(stage, "occlusion_dropped", phase["dropped"],
+                   f"{stage}: the occlusion-aware phase did not run: after the warm-up (logged steps "
+                   f"{phase['first']}–{phase['last']}) the fw-bw check called {100 * phase['occluded']:.0f} % of "
+                   f"the pixels occluded on average, and the collapse guard (teacher.max_occluded = "
+                   f"{max_occluded:g}) dropped {100 * phase['dropped']:.0f} % of the occlusion maps "
+                   f"(guards.max_dropped_masks = {max_dropped:g}), so every pixel counted as in the warm-up: the "
+                   f"forward and backward flows still disagree on most pixels; {advice}")
 
 
 def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float, floor: float = 0.0,
