@@ -86,10 +86,16 @@ def render_markdown(report: dict) -> str:
                 f"(0 = one model).", "", *(f"- {line}" for line in members_lines(m))]
     if report.get("defaults"):
         out += ["", "## What the defaults chose", "", *(f"- {line}" for line in report["defaults"])]
-    if report.get("warnings"):
+    degenerate = [w for w in report.get("warnings", []) if w.get("degenerate", True)]
+    notices = [w for w in report.get("warnings", []) if not w.get("degenerate", True)]
+    if degenerate:
         out += ["", "## Warnings: degenerate training", "",
                 "A stage ran without learning (tasks/training/guards.py; thresholds in the config's `guards` section):", ""]
-        out += [f"- **{w['stage']}** ({w['guard']}, {w['value']:.4g}): {w['message']}" for w in report["warnings"]]
+        out += [_warning_line(w) for w in degenerate]
+    if notices:
+        out += ["", "## Notices", "", "A stage learnt, but part of the method did not run as the paper has it "
+                "(tasks/training/guards.py):", ""]
+        out += [_warning_line(w) for w in notices]
     out += ["", "## Stages", ""]
     for name, info in report["stages"].items():
         out += stage_table(name, info)
@@ -105,6 +111,11 @@ def render_markdown(report: dict) -> str:
     for spec in dict.fromkeys(r["dataset"] for r in report["results"]):
         out.append(f"![{spec}](vis/{figure_name(spec)})")
     return "\n".join(out) + "\n"
+
+
+def _warning_line(w: dict) -> str:
+    """One finding of report.json's ``warnings`` as a Markdown list item."""
+    return f"- **{w['stage']}** ({w['guard']}, {w['value']:.4g}): {w['message']}"
 
 
 def _stage_cell(value) -> str:

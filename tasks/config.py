@@ -426,7 +426,8 @@ class GuardConfig:
     min_student_loss: float = 0.01
     #: a teacher whose collapse guard (teacher.max_occluded) dropped at least this share of its occlusion maps over
     #: the logged steps after the warm-up never ran the occlusion-aware phase: its forward and backward flows still
-    #: disagree on most pixels, so every pixel counted as in the warm-up (judged with at least 5 such steps; 1 = off)
+    #: disagree on most pixels, so every pixel counted as in the warm-up (judged with at least 5 such steps; a
+    #: notice, never a stop; 1 = off)
     max_dropped_masks: float = 0.9
 
 

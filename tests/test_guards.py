@@ -164,6 +164,7 @@ def test_occlusion_phase_is_named_when_the_collapse_guard_dropped_nearly_every_m
     found = guards.check_occlusion_ran(dropped, stage="teachers: t1", warmup_steps=30, max_dropped=0.9,
                                        max_occluded=0.5, advice="try X")
     assert found is not None and found.guard == "occlusion_dropped" and found.value == pytest.approx(0.95)
+    assert not found.degenerate  # the teacher learnt, on every pixel: a notice, never a stop
     assert "the occlusion-aware phase did not run" in found.message and "70 %" in found.message
     assert "teacher.max_occluded = 0.5" in found.message and found.message.endswith("try X")
     half = warm + _occlusion_lines([1.0, 0.0] * 5, first=31)
@@ -193,6 +194,27 @@ def test_act_warns_and_lists_or_stops():
     with pytest.raises(guards.DegenerateTrainingError, match="guards.on_degenerate = stop.*run the same command"):
         guards.act([finding], on_degenerate="stop", warn=said.append)
     assert guards.act([], on_degenerate="stop", warn=said.append) == []
+    # a notice (part of the method did not run, the stage learnt) is warned as one and never stops
+    notice = guards.Finding("teachers: t1", "occlusion_dropped", 0.97, "teachers: t1: the occlusion-aware phase did "
+                            "not run", degenerate=False)
+    said.clear()
+    assert guards.act([notice], on_degenerate="stop", warn=said.append) == [notice.as_dict()]
+    assert said == ["notice: teachers: t1: the occlusion-aware phase did not run"]
+    with pytest.raises(guards.DegenerateTrainingError, match="teachers: t0: the flow collapsed"):
+        guards.act([notice, finding], on_degenerate="stop", warn=said.append)
+
+
+def test_the_report_lists_degenerate_training_and_notices_apart():
+    from distillflow.orchestrator.report import render_markdown
+
+    finding = guards.Finding("student", "flow_collapsed", 0.01, "student: the flow collapsed")
+    notice = guards.Finding("teachers: t0", "occlusion_dropped", 0.95, "teachers: t0: no masks", degenerate=False)
+    base = {"preset": "demo", "wall_s": 1.0, "results": [], "stages": {}}
+    both = render_markdown(dict(base, warnings=[finding.as_dict(), notice.as_dict()]))
+    assert "## Warnings: degenerate training" in both and "## Notices" in both
+    assert both.index("student: the flow collapsed") < both.index("## Notices") < both.index("teachers: t0: no masks")
+    only = render_markdown(dict(base, warnings=[notice.as_dict()]))
+    assert "## Notices" in only and "degenerate training" not in only
 
 
 def _cli(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:

@@ -14,7 +14,9 @@ finished run checks again at no cost:
 - student: its flow collapsed (:func:`check_flow_collapsed`), or its smoothed loss ends at the floor of an exact
   copy of its labels (:func:`check_loss_not_zero`; ψ(0) > 0 makes that floor 4·0.01^0.4 ≈ 0.63, not 0).
 
-Thresholds and the action (``warn`` or ``stop``) are the config's ``guards`` section. Each message ends with what to
+One finding is a notice, not degenerate training (it warns and never stops): a teacher whose occlusion-aware phase
+did not run (:func:`check_occlusion_ran`) still learnt, on every pixel. Thresholds and the action (``warn`` or
+``stop``) are the config's ``guards`` section. Each message ends with what to
 try; the driver passes :func:`what_to_try` of the run's config, which names only what the run did not already do.
 """
 
@@ -69,16 +71,25 @@ class DegenerateTrainingError(DistillFlowError):
 
 @dataclass(frozen=True)
 class Finding:
-    """One degenerate-training finding: the stage, the guard's name, the figure and the message."""
+    """One finding: the stage, the guard's name, the figure and the message. ``degenerate``: the stage did not learn
+    (warned as "degenerate training", and ``guards.on_degenerate = stop`` ends the command); otherwise a notice, that
+    part of the method did not run as the paper has it while the stage still learnt (warned, never stopping)."""
 
     stage: str
     guard: str
     value: float
     message: str
+    degenerate: bool = True
+
+    @property
+    def heading(self) -> str:
+        """How its warning starts."""
+        return "degenerate training" if self.degenerate else "notice"
 
     def as_dict(self) -> dict:
         """JSON-able form for report.json."""
-        return {"stage": self.stage, "guard": self.guard, "value": self.value, "message": self.message}
+        return {"stage": self.stage, "guard": self.guard, "value": self.value, "message": self.message,
+                "degenerate": self.degenerate}
 
 
 def _losses(lines: Sequence[dict], key: str = "loss_ema") -> list[tuple[int, float]]:
@@ -235,13 +246,14 @@ def check_occlusion_ran(lines: Sequence[dict], *, stage: str, warmup_steps: int,
     phase = occlusion_phase(lines, warmup_steps=warmup_steps)
     if max_dropped >= 1 or phase is None or phase["steps"] < min_points or phase["dropped"] < max_dropped:
         return None
-    return Finding(stage, "occlusion_dropped", phase["dropped"],
+    return Finding(stage, "occlusion_dropped", phase["dropped"], degenerate=False, message=
                    f"{stage}: the occlusion-aware phase did not run: after the warm-up (logged steps "
                    f"{phase['first']}–{phase['last']}) the fw-bw check called {100 * phase['occluded']:.0f} % of "
                    f"the pixels occluded on average, and the collapse guard (teacher.max_occluded = "
                    f"{max_occluded:g}) dropped {100 * phase['dropped']:.0f} % of the occlusion maps "
-                   f"(guards.max_dropped_masks = {max_dropped:g}), so every pixel counted as in the warm-up: the "
-                   f"forward and backward flows still disagree on most pixels; {advice}")
+                   f"(guards.max_dropped_masks = {max_dropped:g}), so every pixel counted as in the warm-up (the "
+                   f"teacher learnt, without the paper's occlusion handling): its forward and backward flows still "
+                   f"disagree on most pixels; {advice}")
 
 
 def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float, floor: float = 0.0,
@@ -263,13 +275,14 @@ def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float, f
 
 
 def act(findings: Sequence[Finding], *, on_degenerate: str, warn) -> list[dict]:
-    """Warn of each finding (``warn(message)``) and return them as dicts; with ``on_degenerate = stop`` raise
-    :class:`DegenerateTrainingError` after the warnings. The stage's outputs stay, so once the settings are
-    changed the same command continues."""
+    """Warn of each finding (``warn(message)``) and return them as dicts; with ``on_degenerate = stop`` and a
+    degenerate one, raise :class:`DegenerateTrainingError` after the warnings (notices never stop). The stage's
+    outputs stay, so once the settings are changed the same command continues."""
     for finding in findings:
-        warn(f"degenerate training: {finding.message}")
-    if findings and on_degenerate == "stop":
+        warn(f"{finding.heading}: {finding.message}")
+    degenerate = [f for f in findings if f.degenerate]
+    if degenerate and on_degenerate == "stop":
         raise DegenerateTrainingError(
-            f"stopped by guards.on_degenerate = stop: {findings[0].message}. Everything written so far is kept: "
+            f"stopped by guards.on_degenerate = stop: {degenerate[0].message}. Everything written so far is kept: "
             f"change the settings and run the same command again (or set guards.on_degenerate=warn to go on)")
     return [f.as_dict() for f in findings]
