@@ -184,6 +184,8 @@ def test_the_occlusion_advice_names_the_runs_values():
     advice = guards.occlusion_advice(cfg)
     assert "teacher.steps, now 640" in advice and "teacher.warmup_fraction, now 0.75" in advice
     assert "teacher.optim.schedule, now constant" in advice and "teacher.max_occluded=1" in advice
+    decaying = guards.occlusion_advice(load_config(preset="demo", overrides=["teacher.optim.schedule=one_cycle"]))
+    assert "teacher.optim.schedule" not in decaying and decaying.startswith("try more steps")
 
 
 def test_act_warns_and_lists_or_stops():

@@ -214,13 +214,17 @@ def check_flow_collapsed(lines: Sequence[dict], *, stage: str, min_flow_px: floa
 
 
 def occlusion_advice(cfg: Config) -> str:
-    """What to try when the teachers' occlusion-aware phase did not run, with the run's values."""
+    """What to try when the teachers' occlusion-aware phase did not run, with the run's values: more steps, a longer
+    warm-up, a decaying learning rate unless it already decays, or the paper's unguarded masks."""
     t = cfg.teacher
-    return (f"try more steps (teacher.steps, now {t.steps}) or a longer warm-up on all pixels "
-            f"(teacher.warmup_fraction, now {t.warmup_fraction:g}) so the flows agree before the masks switch on, a "
-            f"learning rate that decays by the end (teacher.optim.schedule, now {t.optim.schedule}), or "
-            f"teacher.max_occluded=1 to apply every mask as the paper does (on short schedules it risks the "
-            f"all-occluded collapse the guard is there for)")
+    tries = [f"more steps (teacher.steps, now {t.steps})",
+             f"a longer warm-up on all pixels so the flows agree before the masks switch on (teacher.warmup_fraction, "
+             f"now {t.warmup_fraction:g})"]
+    if t.optim.schedule == "constant":
+        tries.append("a learning rate that decays by the end (teacher.optim.schedule, now constant)")
+    tries.append("teacher.max_occluded=1 to apply every mask as the paper does (on short schedules it risks the "
+                 "all-occluded collapse the guard is there for)")
+    return "try " + ", ".join(tries[:-1]) + " or " + tries[-1]
 
 
 def occlusion_phase(lines: Sequence[dict], *, warmup_steps: int) -> dict | None:
@@ -246,14 +250,13 @@ def check_occlusion_ran(lines: Sequence[dict], *, stage: str, warmup_steps: int,
     phase = occlusion_phase(lines, warmup_steps=warmup_steps)
     if max_dropped >= 1 or phase is None or phase["steps"] < min_points or phase["dropped"] < max_dropped:
         return None
-    return Finding(stage, "occlusion_dropped", phase["dropped"], degenerate=False, message=
-                   f"{stage}: the occlusion-aware phase did not run: after the warm-up (logged steps "
-                   f"{phase['first']}–{phase['last']}) the fw-bw check called {100 * phase['occluded']:.0f} % of "
-                   f"the pixels occluded on average, and the collapse guard (teacher.max_occluded = "
-                   f"{max_occluded:g}) dropped {100 * phase['dropped']:.0f} % of the occlusion maps "
-                   f"(guards.max_dropped_masks = {max_dropped:g}), so every pixel counted as in the warm-up (the "
-                   f"teacher learnt, without the paper's occlusion handling): its forward and backward flows still "
-                   f"disagree on most pixels; {advice}")
+    message = (f"{stage}: the occlusion-aware phase did not run: after the warm-up (logged steps {phase['first']}–"
+               f"{phase['last']}) the fw-bw check called {100 * phase['occluded']:.0f} % of the pixels occluded on "
+               f"average, and the collapse guard (teacher.max_occluded = {max_occluded:g}) dropped "
+               f"{100 * phase['dropped']:.0f} % of the occlusion maps (guards.max_dropped_masks = {max_dropped:g}), "
+               f"so every pixel counted as in the warm-up (the teacher learnt, without the paper's occlusion "
+               f"handling): its forward and backward flows still disagree on most pixels; {advice}")
+    return Finding(stage, "occlusion_dropped", phase["dropped"], message, degenerate=False)
 
 
 def check_loss_not_zero(lines: Sequence[dict], *, stage: str, min_loss: float, floor: float = 0.0,
