@@ -78,8 +78,16 @@ def test_tiny_run_leaves_every_artifact(tiny_run):
     assert not [p for p in tiny_run.rglob(".tmp-*")]
     # a run that learnt trips no degenerate-training guard (tests/test_guards.py has the runs that do); the label
     # statistics the guards read are in the manifest
-    assert report["warnings"] == [] and "Warnings" not in (tiny_run / "report.md").read_text()
+    assert [w for w in report["warnings"] if w["degenerate"]] == []
+    assert "Warnings: degenerate training" not in (tiny_run / "report.md").read_text()
     assert all(s["flow_px"] > 0 and 0 < s["confident_fw"] < 1 for s in manifest["shards"])  # guard: their mean
+    # what the teachers' occlusion-aware phase saw is in the report; a notice, when there is one, is listed apart
+    for name in ("t0", "t1"):
+        teacher = report["stages"]["teachers"][name]
+        assert 0 <= teacher["occ_maps_dropped"] <= 1 and 0 < teacher["occ_checked"] <= 1, teacher
+    notices = [w for w in report["warnings"] if not w["degenerate"]]
+    assert all(w["guard"] == "occlusion_dropped" for w in notices)
+    assert ("## Notices" in (tiny_run / "report.md").read_text()) == bool(notices)
 
 
 def test_every_stage_leaves_its_curves_and_the_report_links_their_picture(tiny_run):

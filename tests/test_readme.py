@@ -52,8 +52,8 @@ def test_the_first_screen_says_what_it_is_shows_a_picture_and_the_status():
     assert picture and not picture.group(1).startswith(("http", "/")), "a picture by a relative path"
     assert (REPO / picture.group(1)).is_file(), picture.group(1)
     assert "arxiv.org/abs/2106.04195" in first
-    for claim in ("2 CPU cores", "No GPU has run it yet", "does not yet beat OpenCV", "far from the paper's −30 %",
-                  "worse than zero flow"):
+    for claim in ("2 CPU cores", "No GPU has run it yet", "not yet DIS", "still behind Farneback",
+                  "far from the paper's −30 %", "worse than zero flow"):
         assert claim in first, claim
 
 
