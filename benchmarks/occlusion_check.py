@@ -27,7 +27,7 @@ from ..tasks.data.datasets import open_dataset
 from ..tasks.data.sample import FlowSample
 from ..tasks.evaluation.metrics import occlusion_f1
 from ..tasks.infer import load_model
-from ..tasks.method.losses import MAX_OCCLUDED
+from ..tasks.method.losses import MAX_OCCLUDED, dropped_masks
 from ..tasks.method.occlusion import ALPHA1, ALPHA2, fb_occlusion
 
 DATASET = "synthetic?split=test&n=40&size=64x96"
@@ -57,7 +57,7 @@ def check_row(name: str, flows: Flows, samples: Sequence[FlowSample]) -> dict:
         gt_share.append(float(np.mean(sample.occ)))
         f1.append(occlusion_f1(occ, sample.occ, valid=sample.valid))
         chance.append(chance_f1(float(occ.mean()), float(np.mean(sample.occ))))
-        dropped.append(float(occ.mean() > MAX_OCCLUDED))
+        dropped.append(float(dropped_masks(occ_fw, MAX_OCCLUDED)[0]))
     return {"flows": name, "epe": float(np.mean(epe)), "occluded": float(np.mean(share)),
             "gt_occluded": float(np.mean(gt_share)), "occ_f1": float(np.mean([v for v in f1 if v is not None])),
             "chance_f1": float(np.mean(chance)), "dropped_by_guard": float(np.mean(dropped))}

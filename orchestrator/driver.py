@@ -87,7 +87,7 @@ def _drive(args: argparse.Namespace, cfg: Config, root: str, *, defaults: list[s
             report = run_pipeline(cfg, run, board, allow_partial=args.allow_partial, defaults=defaults)
             print(run.format_results(report))
             for w in report["warnings"]:  # stderr: stdout holds the results
-                board.warn(f"{'degenerate training' if w.get('degenerate', True) else 'notice'}: {w['message']}")
+                board.warn(f"{guards.warning_heading(w)}: {w['message']}")
             print(f"report: {run.path('report.md')}")
         elif args.command == "teachers":
             stage_pretrain(cfg, run, board)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 
+from ..tasks.training import guards
+
 COLUMNS = ("epe_all", "epe_noc", "epe_occ", "fl_all", "occ_f1")
 
 
@@ -86,8 +88,8 @@ def render_markdown(report: dict) -> str:
                 f"(0 = one model).", "", *(f"- {line}" for line in members_lines(m))]
     if report.get("defaults"):
         out += ["", "## What the defaults chose", "", *(f"- {line}" for line in report["defaults"])]
-    degenerate = [w for w in report.get("warnings", []) if w.get("degenerate", True)]
-    notices = [w for w in report.get("warnings", []) if not w.get("degenerate", True)]
+    degenerate = [w for w in report.get("warnings", []) if guards.is_degenerate(w)]
+    notices = [w for w in report.get("warnings", []) if not guards.is_degenerate(w)]
     if degenerate:
         out += ["", "## Warnings: degenerate training", "",
                 "A stage ran without learning (tasks/training/guards.py; thresholds in the config's `guards` section):", ""]

@@ -322,7 +322,12 @@ def guard_collapse(occ: torch.Tensor, max_occluded: float | None) -> torch.Tenso
     avoids it with a long warm-up (200k of 800k iterations); on short CPU schedules the flows are not yet
     consistent when the masks switch on, so the mask of such a sample is dropped instead. None disables the guard.
     """
-    return torch.where(dropped_masks(occ, max_occluded).view(-1, 1, 1, 1), torch.zeros_like(occ), occ)
+    return _without(occ, dropped_masks(occ, max_occluded))
+
+
+def _without(occ: torch.Tensor, dropped: torch.Tensor) -> torch.Tensor:
+    """``occ`` with the maps of the ``dropped`` samples (B bools) zeroed."""
+    return torch.where(dropped.view(-1, 1, 1, 1), torch.zeros_like(occ), occ)
 
 
 def dropped_masks(occ: torch.Tensor, max_occluded: float | None) -> torch.Tensor:
@@ -339,9 +344,10 @@ def guarded_occlusion(flow_fw: torch.Tensor, flow_bw: torch.Tensor, *, alpha1: f
     share the check calls occluded (before the guard: a dropped mask does not read as "nothing occluded"), and
     occ_dropped, the share of the batch's maps (both directions) the guard dropped, whose pixels all count."""
     raw_fw, raw_bw = fb_occlusion(flow_fw, flow_bw, alpha1=alpha1, alpha2=alpha2)
-    dropped = torch.cat([dropped_masks(raw_fw, max_occluded), dropped_masks(raw_bw, max_occluded)])
-    terms = {"occ_fraction": 0.5 * (raw_fw.mean() + raw_bw.mean()), "occ_dropped": dropped.float().mean()}
-    return guard_collapse(raw_fw, max_occluded), guard_collapse(raw_bw, max_occluded), terms
+    dropped_fw, dropped_bw = dropped_masks(raw_fw, max_occluded), dropped_masks(raw_bw, max_occluded)
+    terms = {"occ_fraction": 0.5 * (raw_fw.mean() + raw_bw.mean()),
+             "occ_dropped": torch.cat([dropped_fw, dropped_bw]).float().mean()}
+    return _without(raw_fw, dropped_fw), _without(raw_bw, dropped_bw), terms
 
 
 def teacher_loss(img1: torch.Tensor, img2: torch.Tensor, flow_fw: torch.Tensor, flow_bw: torch.Tensor, *,

@@ -81,15 +81,21 @@ class Finding:
     message: str
     degenerate: bool = True
 
-    @property
-    def heading(self) -> str:
-        """How its warning starts."""
-        return "degenerate training" if self.degenerate else "notice"
-
     def as_dict(self) -> dict:
         """JSON-able form for report.json."""
         return {"stage": self.stage, "guard": self.guard, "value": self.value, "message": self.message,
                 "degenerate": self.degenerate}
+
+
+def is_degenerate(finding: dict) -> bool:
+    """Whether a finding as report.json keeps it (:meth:`Finding.as_dict`) is degenerate training, not a notice; one
+    written before notices existed is."""
+    return bool(finding.get("degenerate", True))
+
+
+def warning_heading(finding: dict) -> str:
+    """How the warning of a finding as report.json keeps it starts."""
+    return "degenerate training" if is_degenerate(finding) else "notice"
 
 
 def _losses(lines: Sequence[dict], key: str = "loss_ema") -> list[tuple[int, float]]:
@@ -281,11 +287,12 @@ def act(findings: Sequence[Finding], *, on_degenerate: str, warn) -> list[dict]:
     """Warn of each finding (``warn(message)``) and return them as dicts; with ``on_degenerate = stop`` and a
     degenerate one, raise :class:`DegenerateTrainingError` after the warnings (notices never stop). The stage's
     outputs stay, so once the settings are changed the same command continues."""
-    for finding in findings:
-        warn(f"{finding.heading}: {finding.message}")
+    found = [f.as_dict() for f in findings]
+    for finding in found:
+        warn(f"{warning_heading(finding)}: {finding['message']}")
     degenerate = [f for f in findings if f.degenerate]
     if degenerate and on_degenerate == "stop":
         raise DegenerateTrainingError(
             f"stopped by guards.on_degenerate = stop: {degenerate[0].message}. Everything written so far is kept: "
             f"change the settings and run the same command again (or set guards.on_degenerate=warn to go on)")
-    return [f.as_dict() for f in findings]
+    return found
